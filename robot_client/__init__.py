@@ -1,0 +1,1 @@
+"""robot_client subpackage of ugotme."""

@@ -1,0 +1,10 @@
+"""Torch-free runtime: bundle loading, face detection and encoding, text, fusion, the Engine.
+
+Imports only numpy, opencv-python-headless, onnxruntime, tokenizers and the standard library.
+"""
+
+from .errors import FrameDecodeError, ManifestError, ProtocolError, TurnError, UGotMeError
+from .manifest import LABELS, Manifest
+
+__all__ = ["FrameDecodeError", "LABELS", "Manifest", "ManifestError", "ProtocolError", "TurnError",
+           "UGotMeError"]

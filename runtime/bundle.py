@@ -1,0 +1,112 @@
+"""Open a bundle folder: read its manifest, check hashes, open one session per graph and check
+each graph's inputs and outputs against the manifest. A mismatch is a ManifestError naming it."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import onnxruntime as ort
+
+from .errors import ManifestError
+from .manifest import GRAPH_ROLES, GraphFile, GraphSpec, Manifest, TensorSpec, verify_hashes
+from .sessions import SessionOptions, make_session
+
+log = logging.getLogger(__name__)
+
+_ORT_TYPES = {"tensor(float)": "float32", "tensor(int64)": "int64"}
+
+
+@dataclass(frozen=True)
+class BundleOptions:
+    """Which precision to run and the thread settings of each graph's session.
+
+    ``precision``: "auto" takes int8 where the bundle kept an int8 variant (it passed its gate),
+    "fp32" forces fp32, "int8" requires int8 for every graph that has one and fails otherwise.
+    """
+
+    precision: str = "auto"
+    sessions: dict[str, SessionOptions] = field(default_factory=dict)  # role -> options
+    default_session: SessionOptions = SessionOptions()
+    verify_hashes: bool = True
+
+    def session_for(self, role: str) -> SessionOptions:
+        return self.sessions.get(role, self.default_session)
+
+
+@dataclass
+class Bundle:
+    path: Path
+    manifest: Manifest
+    sessions: dict[str, ort.InferenceSession]
+    chosen: dict[str, GraphFile]  # role -> file actually loaded
+
+    @property
+    def version(self) -> str:
+        return f"{self.manifest.bundle_name}@{self.manifest.bundle_version}"
+
+
+def choose_file(role: str, spec: GraphSpec, precision: str) -> GraphFile:
+    if precision == "fp32":
+        return spec.files["fp32"]
+    if precision == "int8":
+        if "int8" not in spec.files:
+            raise ManifestError(f"graph {role}: no int8 variant ({spec.int8_status})")
+        return spec.files["int8"]
+    if precision == "auto":
+        return spec.files.get("int8", spec.files["fp32"])
+    raise ManifestError(f"precision {precision!r} not in ('auto', 'fp32', 'int8')")
+
+
+def check_graph(role: str, spec: GraphSpec, session: ort.InferenceSession) -> None:
+    """Compare the session's inputs/outputs with the manifest's declaration."""
+    diffs: list[str] = []
+    for kind, declared, actual in (("input", spec.inputs, session.get_inputs()),
+                                   ("output", spec.outputs, session.get_outputs())):
+        if [t.name for t in declared] != [a.name for a in actual]:
+            diffs.append(f"{kind} names {[a.name for a in actual]} != manifest {[t.name for t in declared]}")
+            continue
+        for t, a in zip(declared, actual):
+            dtype = _ORT_TYPES.get(a.type, a.type)
+            if dtype != t.dtype:
+                diffs.append(f"{kind} {t.name}: dtype {dtype} != manifest {t.dtype}")
+            if len(a.shape) != len(t.shape):
+                diffs.append(f"{kind} {t.name}: rank {len(a.shape)} != manifest {len(t.shape)}")
+                continue
+            for i, (dim, want) in enumerate(zip(a.shape, t.shape)):
+                if isinstance(want, int) and dim != want:
+                    diffs.append(f"{kind} {t.name}: axis {i} is {dim}, manifest says {want}")
+                if isinstance(want, str) and isinstance(dim, int):
+                    diffs.append(f"{kind} {t.name}: axis {i} is fixed {dim}, manifest says dynamic {want!r}")
+    if diffs:
+        raise ManifestError(f"graph {role} does not match the manifest: " + "; ".join(diffs))
+
+
+def open_bundle(path: Path, options: Optional[BundleOptions] = None) -> Bundle:
+    options = options or BundleOptions()
+    path = Path(path)
+    manifest = Manifest.load(path)
+    if options.verify_hashes:
+        verify_hashes(manifest, path)
+    sessions: dict[str, ort.InferenceSession] = {}
+    chosen: dict[str, GraphFile] = {}
+    for role in GRAPH_ROLES:
+        spec = manifest.graphs[role]
+        gf = choose_file(role, spec, options.precision)
+        try:
+            sess = make_session(path / gf.file, options.session_for(role))
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise ManifestError(f"graph {role}: {gf.file} could not be loaded: {exc}") from exc
+        check_graph(role, spec, sess)
+        sessions[role], chosen[role] = sess, gf
+        log.info("loaded %s: %s (%s)%s", role, gf.file, gf.precision,
+                 "" if spec.trained else " [UNTRAINED]")
+    if manifest.untrained_components:
+        log.warning("bundle %s has untrained components: %s", path, ", ".join(manifest.untrained_components))
+    return Bundle(path, manifest, sessions, chosen)
+
+
+def spec_names(specs: list[TensorSpec]) -> list[str]:
+    return [t.name for t in specs]

@@ -1,0 +1,408 @@
+"""The bundle manifest: the one contract between the exporter and the runtime.
+
+Everything the runtime needs to know about a bundle lives here as data: every graph's input and
+output names, dtypes and symbolic shapes, the preprocessing constants, the label order, the prompt
+templates, the context limits, per-file sha256 hashes, exporter versions and the parity/accuracy
+gates measured at export. The exporter imports these dataclasses and writes ``manifest.json``; the
+runtime reads it back and never retypes a name or a constant.
+
+``GRAPH_SIGNATURES`` declares, once, what each graph role looks like. The exporter exports with
+exactly those names; the runtime checks each ONNX file against the manifest (``bundle.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+from .errors import ManifestError
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+
+# Label order as in the reference training code (DESIGN.md section 2).
+LABELS: tuple[str, ...] = ("neutral", "surprise", "fear", "sadness", "joy", "disgust", "anger")
+
+ROLE_PNET = "mtcnn_pnet"
+ROLE_RNET = "mtcnn_rnet"
+ROLE_ONET = "mtcnn_onet"
+ROLE_FACE = "face_encoder"
+ROLE_TEXT = "text_encoder"
+ROLE_FUSION = "fusion"
+GRAPH_ROLES: tuple[str, ...] = (ROLE_PNET, ROLE_RNET, ROLE_ONET, ROLE_FACE, ROLE_TEXT, ROLE_FUSION)
+
+PRECISIONS: tuple[str, ...] = ("fp32", "int8")
+DTYPES: tuple[str, ...] = ("float32", "int64")
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """One graph input or output. ``shape`` entries are ints (fixed) or strings (symbolic axes)."""
+
+    name: str
+    dtype: str
+    shape: tuple[Union[int, str], ...]
+
+    def __post_init__(self) -> None:
+        if self.dtype not in DTYPES:
+            raise ManifestError(f"tensor {self.name!r}: dtype {self.dtype!r} not in {DTYPES}")
+
+
+@dataclass(frozen=True)
+class GraphSignature:
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+
+
+def _t(name: str, dtype: str, *shape: Union[int, str]) -> TensorSpec:
+    return TensorSpec(name, dtype, tuple(shape))
+
+
+def graph_signature(role: str, *, text_hidden: int = 0, face_dim: int = 512,
+                    text_tokens: Union[int, str] = "tokens",
+                    face_frames: Union[int, str] = "frames") -> GraphSignature:
+    """The declared inputs/outputs of one graph role.
+
+    Shapes and layouts (also the docstring of each runtime wrapper):
+      mtcnn_pnet: image (1, 3, H, W) float32 RGB, (x - 127.5) / 128 -> reg (1, 4, h, w), prob (1, 2, h, w)
+      mtcnn_rnet: crops (N, 3, 24, 24) -> reg (N, 4), prob (N, 2)
+      mtcnn_onet: crops (N, 3, 48, 48) -> reg (N, 4), landmarks (N, 10), prob (N, 2)
+      face_encoder: faces (N, 3, 160, 160) float32 (see FacePreprocess) -> embeddings (N, 512)
+      text_encoder: input_ids, attention_mask (B, T) int64 -> hidden_states (B, T, H) float32
+      fusion: text_states (B, T, H), text_mask (B, T) int64, face_embeddings (B, F, 512),
+              face_mask (B, F) int64 -> logits (B, 7)
+    """
+    if role == ROLE_PNET:
+        return GraphSignature(
+            (_t("image", "float32", 1, 3, "height", "width"),),
+            (_t("reg", "float32", 1, 4, "out_height", "out_width"),
+             _t("prob", "float32", 1, 2, "out_height", "out_width")))
+    if role == ROLE_RNET:
+        return GraphSignature(
+            (_t("crops", "float32", "boxes", 3, 24, 24),),
+            (_t("reg", "float32", "boxes", 4), _t("prob", "float32", "boxes", 2)))
+    if role == ROLE_ONET:
+        return GraphSignature(
+            (_t("crops", "float32", "boxes", 3, 48, 48),),
+            (_t("reg", "float32", "boxes", 4), _t("landmarks", "float32", "boxes", 10),
+             _t("prob", "float32", "boxes", 2)))
+    if role == ROLE_FACE:
+        return GraphSignature(
+            (_t("faces", "float32", "faces", 3, 160, 160),),
+            (_t("embeddings", "float32", "faces", face_dim),))
+    if role == ROLE_TEXT:
+        return GraphSignature(
+            (_t("input_ids", "int64", "batch", text_tokens),
+             _t("attention_mask", "int64", "batch", text_tokens)),
+            (_t("hidden_states", "float32", "batch", text_tokens, text_hidden),))
+    if role == ROLE_FUSION:
+        return GraphSignature(
+            (_t("text_states", "float32", "batch", text_tokens, text_hidden),
+             _t("text_mask", "int64", "batch", text_tokens),
+             _t("face_embeddings", "float32", "batch", face_frames, face_dim),
+             _t("face_mask", "int64", "batch", face_frames)),
+            (_t("logits", "float32", "batch", len(LABELS)),))
+    raise ManifestError(f"unknown graph role {role!r}; known: {GRAPH_ROLES}")
+
+
+@dataclass
+class GateRecord:
+    """One parity or accuracy check measured at export (``value`` compared with ``threshold``)."""
+
+    name: str  # what was compared, e.g. "astronaut: onnx fp32 vs torch"
+    metric: str  # "max_abs_diff" | "argmax_agreement" | "cosine_min" | ...
+    value: float
+    threshold: float
+    higher_is_better: bool = False
+    passed: bool = False
+    inputs: str = ""  # what the inputs were (random / real data and its source)
+
+
+@dataclass
+class GraphFile:
+    file: str
+    sha256: str
+    size_bytes: int
+    precision: str  # "fp32" | "int8"
+    quantization: str = ""  # "" | "dynamic-per-channel" | "static-qdq"
+    gates: list[GateRecord] = field(default_factory=list)
+
+
+@dataclass
+class GraphSpec:
+    """One exported graph and its precision variants."""
+
+    inputs: list[TensorSpec]
+    outputs: list[TensorSpec]
+    files: dict[str, GraphFile]  # precision -> file
+    trained: bool
+    weights_source: str  # where the weights came from, in words
+    int8_status: str = "not built"  # "kept" | "not built" | "rejected: <why>"
+    notes: str = ""
+
+    @property
+    def input_names(self) -> list[str]:
+        return [t.name for t in self.inputs]
+
+    @property
+    def output_names(self) -> list[str]:
+        return [t.name for t in self.outputs]
+
+
+@dataclass
+class DetectorConfig:
+    """MTCNN cascade constants (facenet-pytorch defaults)."""
+
+    min_face_size: int = 20
+    thresholds: tuple[float, float, float] = (0.6, 0.7, 0.7)
+    scale_factor: float = 0.709
+    channel_order: str = "RGB"
+    pixel_offset: float = 127.5
+    pixel_scale: float = 0.0078125  # (x - offset) * scale
+    pnet_stride: int = 2
+    pnet_cell_size: int = 12
+    nms_pnet_scale: float = 0.5
+    nms_pnet_all: float = 0.7
+    nms_rnet: float = 0.7
+    nms_onet: float = 0.7  # "Min" overlap as in facenet-pytorch
+
+
+@dataclass
+class FacePreprocess:
+    """How a detected face becomes a face-encoder input (training, export and runtime alike)."""
+
+    crop_size: int = 160
+    margin: int = 0  # pixels added around the box before cropping (facenet default 0)
+    interpolation: str = "area"  # cv2 resize of the box crop
+    channel_order: str = "RGB"
+    pixel_offset: float = 127.5
+    pixel_scale: float = 0.0078125  # (x - offset) * scale: [-1, 1) as InceptionResnetV1 was trained
+    neutral_normalisation: str = "delta_first_face"  # "delta_first_face" | "none"
+    max_frames: int = 100
+    min_confidence: float = 0.9  # active-speaker candidates
+    min_size: int = 40  # pixels, shorter box side
+
+
+@dataclass
+class PromptTemplate:
+    """Token layout of one text input (the reference's SPCL-style prompt).
+
+    ids = [bos] + ctx_1 + ... + ctx_k + query_prefix + current + suffix ; each turn is tokenised
+    alone with its special tokens and its leading bos dropped (so it ends in eos). Then left
+    truncation to ``TextConfig.max_tokens``.
+    """
+
+    turn: str  # e.g. "{speaker}:{text}" (training) or "{text}" (deployment)
+    query_prefix: str  # "For utterance:"
+    suffix: str  # "{speaker} feels {mask}" (training) or "speaker feels {mask}" (deployment)
+
+
+@dataclass
+class TextConfig:
+    tokenizer_file: str
+    tokenizer_source: str  # what the tokenizer is, in words
+    max_tokens: int
+    truncation_side: str  # "left" as in the reference
+    pad_id: int
+    bos_id: int
+    eos_id: int
+    mask_token: str
+    mask_id: int
+    hidden_size: int
+    context_turns: int = 8
+    training_prompt: PromptTemplate = field(default_factory=lambda: PromptTemplate(
+        "{speaker}:{text}", "For utterance:", "{speaker} feels {mask}"))
+    deployment_prompt: PromptTemplate = field(default_factory=lambda: PromptTemplate(
+        "{text}", "For utterance:", "speaker feels {mask}"))
+
+
+@dataclass
+class FusionConfig:
+    variant: str  # "reference" (no key-padding mask: logits depend on padding) | "masked"
+    padding: str  # "exact" (pad to text_tokens / max_frames) | "dynamic" (real lengths)
+    text_tokens: int  # fixed token count in exact mode, upper bound in dynamic mode
+    max_frames: int
+    hidden_size: int = 768
+    agreement_gates: list[GateRecord] = field(default_factory=list)  # dynamic vs exact, if used
+
+
+@dataclass
+class Manifest:
+    bundle_name: str
+    bundle_version: str
+    created_utc: str
+    exporter_versions: dict[str, str]
+    labels: list[str]
+    graphs: dict[str, GraphSpec]
+    detector: DetectorConfig
+    face: FacePreprocess
+    text: TextConfig
+    fusion: FusionConfig
+    extra_files: dict[str, str] = field(default_factory=dict)  # relative path -> sha256
+    description: str = ""
+    format_version: int = FORMAT_VERSION
+
+    @property
+    def untrained_components(self) -> list[str]:
+        return [role for role, g in self.graphs.items() if not g.trained]
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=False)
+
+    def write(self, bundle_dir: Path) -> Path:
+        path = Path(bundle_dir) / MANIFEST_NAME
+        path.write_text(self.to_json() + "\n", encoding="utf-8")
+        return path
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Manifest":
+        version = data.get("format_version")
+        if version != FORMAT_VERSION:
+            raise ManifestError(
+                f"manifest format_version {version!r} is not supported (this runtime reads {FORMAT_VERSION})")
+        manifest = _build(cls, data, "manifest")
+        manifest.validate()
+        return manifest
+
+    @classmethod
+    def load(cls, bundle_dir: Path) -> "Manifest":
+        path = Path(bundle_dir) / MANIFEST_NAME
+        if not path.is_file():
+            raise ManifestError(f"{path}: no manifest (is {bundle_dir} a bundle folder?)")
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ManifestError(f"{path}: not valid JSON: {exc}") from exc
+        if not isinstance(data, dict):
+            raise ManifestError(f"{path}: top level must be an object")
+        return cls.from_dict(data)
+
+    def validate(self) -> None:
+        """Internal consistency: roles, labels, precisions, declared signatures."""
+        if tuple(self.labels) != LABELS:
+            raise ManifestError(f"labels {self.labels} differ from the runtime's {list(LABELS)}")
+        missing = [r for r in GRAPH_ROLES if r not in self.graphs]
+        unknown = [r for r in self.graphs if r not in GRAPH_ROLES]
+        if missing or unknown:
+            raise ManifestError(f"graphs: missing roles {missing}, unknown roles {unknown}")
+        for role, g in self.graphs.items():
+            if "fp32" not in g.files:
+                raise ManifestError(f"graph {role}: no fp32 file")
+            for prec, f in g.files.items():
+                if prec not in PRECISIONS or f.precision != prec:
+                    raise ManifestError(f"graph {role}: bad precision entry {prec!r}/{f.precision!r}")
+                if Path(f.file).is_absolute() or ".." in Path(f.file).parts:
+                    raise ManifestError(f"graph {role}: file {f.file!r} must be inside the bundle")
+        if self.text.truncation_side not in ("left", "right"):
+            raise ManifestError(f"text.truncation_side {self.text.truncation_side!r}")
+        if self.fusion.variant not in ("reference", "masked"):
+            raise ManifestError(f"fusion.variant {self.fusion.variant!r}")
+        if self.fusion.padding not in ("exact", "dynamic"):
+            raise ManifestError(f"fusion.padding {self.fusion.padding!r}")
+        if self.face.neutral_normalisation not in ("delta_first_face", "none"):
+            raise ManifestError(f"face.neutral_normalisation {self.face.neutral_normalisation!r}")
+
+    def all_files(self) -> dict[str, str]:
+        """Every file of the bundle (relative path -> sha256), graphs and extras."""
+        out = dict(self.extra_files)
+        for g in self.graphs.values():
+            for f in g.files.values():
+                out[f.file] = f.sha256
+        return out
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def verify_hashes(manifest: Manifest, bundle_dir: Path) -> None:
+    """Raise ManifestError naming every file that is missing or whose sha256 differs."""
+    problems = []
+    for rel, expected in sorted(manifest.all_files().items()):
+        path = Path(bundle_dir) / rel
+        if not path.is_file():
+            problems.append(f"{rel}: missing")
+            continue
+        actual = sha256_file(path)
+        if actual != expected:
+            problems.append(f"{rel}: sha256 {actual[:12]}... != manifest {expected[:12]}...")
+    if problems:
+        raise ManifestError(f"bundle {bundle_dir} does not match its manifest: " + "; ".join(problems))
+
+
+# --- strict dict -> dataclass conversion (unknown or missing keys are errors) -----------------
+
+def _build(tp: Any, value: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ManifestError(f"{where}: expected an object, got {type(value).__name__}")
+        hints = typing.get_type_hints(tp)
+        flds = {f.name: f for f in dataclasses.fields(tp)}
+        unknown = sorted(set(value) - set(flds))
+        if unknown:
+            raise ManifestError(f"{where}: unknown keys {unknown}")
+        kwargs = {}
+        for name, f in flds.items():
+            if name not in value:
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                    raise ManifestError(f"{where}: missing key {name!r}")
+                continue
+            kwargs[name] = _build(hints[name], value[name], f"{where}.{name}")
+        try:
+            return tp(**kwargs)
+        except ManifestError:
+            raise
+        except (TypeError, ValueError) as exc:
+            raise ManifestError(f"{where}: {exc}") from exc
+    if origin in (Union, types.UnionType):
+        errors = []
+        for arg in typing.get_args(tp):
+            try:
+                return _build(arg, value, where)
+            except ManifestError as exc:
+                errors.append(str(exc))
+        raise ManifestError(f"{where}: {value!r} fits none of {typing.get_args(tp)}")
+    if origin is list:
+        (arg,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ManifestError(f"{where}: expected a list")
+        return [_build(arg, v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ManifestError(f"{where}: expected a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_build(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ManifestError(f"{where}: expected {len(args)} items, got {len(value)}")
+        return tuple(_build(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if origin is dict:
+        kt, vt = typing.get_args(tp)
+        if not isinstance(value, dict):
+            raise ManifestError(f"{where}: expected an object")
+        return {_build(kt, k, where): _build(vt, v, f"{where}.{k}") for k, v in value.items()}
+    if tp is Any:
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ManifestError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp in (int, str, bool):
+        if type(value) is not tp:
+            raise ManifestError(f"{where}: expected {tp.__name__}, got {value!r}")
+        return value
+    raise ManifestError(f"{where}: unsupported type {tp}")

@@ -1,0 +1,49 @@
+"""onnxruntime session creation with explicit thread settings (no host-core auto-sizing)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import onnxruntime as ort
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """Threading for one graph's session.
+
+    Defaults suit a 2-core host where the vision worker and the turn path share the cores:
+    spinning is off (measured here: spinning threads doubled MTCNN time when sessions share cores).
+    """
+
+    intra_op_threads: int = 1
+    inter_op_threads: int = 1
+    allow_spinning: bool = False
+    graph_optimization: str = "all"  # "all" | "extended" | "basic" | "disabled"
+
+
+_OPT_LEVELS = {
+    "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+    "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+    "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+    "disabled": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+}
+
+
+def make_session(path: Path, options: SessionOptions = SessionOptions()) -> ort.InferenceSession:
+    """Create a CPU session for ``path`` with exactly the thread settings in ``options``."""
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = max(1, int(options.intra_op_threads))
+    so.inter_op_num_threads = max(1, int(options.inter_op_threads))
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = _OPT_LEVELS[options.graph_optimization]
+    spin = "1" if options.allow_spinning else "0"
+    so.add_session_config_entry("session.intra_op.allow_spinning", spin)
+    so.add_session_config_entry("session.inter_op.allow_spinning", spin)
+    so.log_severity_level = 3
+    log.debug("session %s: intra=%d inter=%d spin=%s", Path(path).name,
+              so.intra_op_num_threads, so.inter_op_num_threads, spin)
+    return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])

@@ -1,0 +1,5 @@
+import sys
+
+from ugotme.cli import main
+
+sys.exit(main())
