@@ -6,12 +6,13 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import onnxruntime as ort
 
 from .errors import ManifestError
-from .manifest import GRAPH_ROLES, GraphFile, GraphSpec, Manifest, TensorSpec, verify_hashes
+from .manifest import (GRAPH_ROLES, GraphFile, GraphSpec, Manifest, TensorSpec, sha256_file,
+                       verify_hashes)
 from .sessions import SessionOptions, make_session
 
 log = logging.getLogger(__name__)
@@ -105,6 +106,39 @@ def open_bundle(path: Path, options: Optional[BundleOptions] = None) -> Bundle:
                  "" if spec.trained else " [UNTRAINED]")
     if manifest.untrained_components:
         log.warning("bundle %s has untrained components: %s", path, ", ".join(manifest.untrained_components))
+    return Bundle(path, manifest, sessions, chosen)
+
+
+def open_graphs(path: Path, roles: Sequence[str], options: Optional[BundleOptions] = None) -> Bundle:
+    """Open only some graphs of a bundle (e.g. the three MTCNN roles for ``ugotme detect``).
+
+    Same checks as open_bundle, restricted to ``roles``: the manifest is read and validated, the
+    sha256 of each chosen graph file is checked (other files are not read), and each session is
+    checked against the manifest. The returned Bundle's ``sessions``/``chosen`` hold only ``roles``.
+    """
+    options = options or BundleOptions()
+    path = Path(path)
+    manifest = Manifest.load(path)
+    unknown = [r for r in roles if r not in GRAPH_ROLES]
+    if unknown:
+        raise ManifestError(f"unknown graph roles {unknown}; known: {GRAPH_ROLES}")
+    sessions: dict[str, ort.InferenceSession] = {}
+    chosen: dict[str, GraphFile] = {}
+    for role in roles:
+        spec = manifest.graphs[role]
+        gf = choose_file(role, spec, options.precision)
+        file = path / gf.file
+        if not file.is_file():
+            raise ManifestError(f"graph {role}: {gf.file} missing from bundle {path}")
+        if options.verify_hashes and sha256_file(file) != gf.sha256:
+            raise ManifestError(f"graph {role}: {gf.file} sha256 differs from the manifest")
+        try:
+            sess = make_session(file, options.session_for(role))
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise ManifestError(f"graph {role}: {gf.file} could not be loaded: {exc}") from exc
+        check_graph(role, spec, sess)
+        sessions[role], chosen[role] = sess, gf
+        log.info("loaded %s: %s (%s)", role, gf.file, gf.precision)
     return Bundle(path, manifest, sessions, chosen)
 
 

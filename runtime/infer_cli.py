@@ -1,9 +1,137 @@
-"""`ugotme infer` (owned by the runtime-engine engineer; placeholder until then)."""
+"""`ugotme infer`: run a recorded clip with timed dialogue turns through the Engine.
+
+The turns file holds JSON lines ``{"text": ..., "start": s, "end": s, "speaker"?: ..., "from_robot"?:
+bool, "person_id"?: ...}`` with times in seconds of the video's clock (frame i is at i / fps). Frames
+are fed in order (JPEG-encoded as the robot's camera sends them, or raw bgr8), and each turn is
+answered once every frame up to its end has been fed, in order of turn end. One JSON line per turn
+is printed to stdout: the TurnResult as a dict (an invalid turn prints ``{"line": n, "error": ...}``).
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional, TextIO
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class InferOptions:
+    bundle: Path
+    video: Path
+    turns: Path
+    precision: str = "auto"
+    frame_format: str = "jpeg"
+    jpeg_quality: int = 90
+    frame_selection: str = "first"
+    worker: bool = True
+    seed: Optional[int] = 0
+    detect_max_side: Optional[int] = 640
+
+
+def read_turns(path: Path) -> list[tuple[int, dict[str, Any]]]:
+    """(line number, turn dict) for every non-empty line, sorted by end time (stable)."""
+    turns = []
+    for n, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            item = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}:{n}: not JSON: {exc}") from exc
+        if not isinstance(item, dict) or "text" not in item or "end" not in item:
+            raise ValueError(f"{path}:{n}: a turn needs at least 'text' and 'end'")
+        unknown = set(item) - {"text", "start", "end", "speaker", "from_robot", "person_id", "duration"}
+        if unknown:
+            raise ValueError(f"{path}:{n}: unknown keys {sorted(unknown)}")
+        turns.append((n, item))
+    turns.sort(key=lambda t: float(t[1]["end"]))
+    return turns
+
+
+def run_infer(opts: InferOptions, out: TextIO = sys.stdout) -> int:
+    import cv2
+
+    from .engine import Engine, EngineOptions
+    from .errors import UGotMeError
+
+    turns = read_turns(opts.turns)
+    cap = cv2.VideoCapture(str(opts.video))
+    if not cap.isOpened():
+        raise ValueError(f"{opts.video}: cannot open the video")
+    fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
+    width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    raw = opts.frame_format == "bgr8"
+    engine_opts = EngineOptions(precision=opts.precision, frame_selection=opts.frame_selection,
+                                worker=opts.worker, seed=opts.seed, detect_max_side=opts.detect_max_side,
+                                max_frame_bytes=max(width * height * 3, 1 << 20))
+    frame_index = 0
+    exhausted = False
+    with Engine.from_bundle(opts.bundle, engine_opts) as engine:
+        for n, item in turns:
+            end = float(item["end"])
+            while not exhausted and frame_index / fps <= end:
+                ok, frame = cap.read()
+                if not ok:
+                    exhausted = True
+                    break
+                ts = frame_index / fps
+                if raw:
+                    engine.push_frame(frame, ts, frame_index, fmt="bgr8", width=frame.shape[1],
+                                      height=frame.shape[0])
+                else:
+                    ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality])
+                    engine.push_frame(buf, ts, frame_index)
+                frame_index += 1
+            engine.wait_idle(timeout=600.0)  # offline: let the worker catch up, as a fast host would
+            try:
+                result = engine.on_turn(item["text"], item.get("start"), end, speaker=item.get("speaker"),
+                                        from_robot=bool(item.get("from_robot", False)),
+                                        duration=item.get("duration"), person_id=item.get("person_id"))
+                record: dict[str, Any] = dataclasses.asdict(result)
+            except UGotMeError as exc:
+                record = {"line": n, "error": str(exc)}
+            out.write(json.dumps(record) + "\n")
+            out.flush()
+        log.info("fed %d frames at %.2f fps; %s", frame_index, fps, engine.stats())
+    cap.release()
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    opts = InferOptions(bundle=args.bundle, video=args.video, turns=args.turns, precision=args.precision,
+                        frame_format=args.frame_format, jpeg_quality=args.jpeg_quality,
+                        frame_selection=args.frame_selection, worker=not args.no_worker, seed=args.seed,
+                        detect_max_side=args.detect_max_side or None)
+    try:
+        return run_infer(opts)
+    except (ValueError, OSError) as exc:
+        log.error("%s", exc)
+        return 2
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
-    """Add the `infer` subcommand (not yet implemented)."""
+    """Add the `infer` subcommand."""
+    p = sub.add_parser("infer", help="run a recorded video with timed turns; one JSON line per turn",
+                       description=__doc__)
+    p.add_argument("--bundle", type=Path, required=True, help="bundle folder (manifest.json, graphs)")
+    p.add_argument("--video", type=Path, required=True, help="video file readable by OpenCV")
+    p.add_argument("--turns", type=Path, required=True, help="JSON lines: text, start, end[, speaker, from_robot]")
+    p.add_argument("--precision", choices=["auto", "fp32", "int8"], default="auto",
+                   help="auto: int8 where the bundle kept it (passed its accuracy gate)")
+    p.add_argument("--frame-format", choices=["jpeg", "bgr8"], default="jpeg",
+                   help="jpeg: re-encode frames as the robot's camera sends them; bgr8: raw (more memory)")
+    p.add_argument("--jpeg-quality", type=int, default=90)
+    p.add_argument("--frame-selection", choices=["first", "uniform"], default="first",
+                   help="which face frames of a long turn enter the model (first 100 as in training)")
+    p.add_argument("--no-worker", action="store_true", help="do all vision work at the end of each turn")
+    p.add_argument("--seed", type=int, default=0, help="expression variant choice")
+    p.add_argument("--detect-max-side", type=int, default=640,
+                   help="run MTCNN on frames shrunk to this longer side (0: full size); crops use full frames")
+    p.set_defaults(func=_run)

@@ -1,0 +1,229 @@
+"""The PyTorch baseline: the bundle's own weights in PyTorch eager mode, run the way the paper's
+reference server runs them -- everything at the end of the turn.
+
+Per turn (``TorchBaseline.end_of_turn``): decode every buffered JPEG frame of the utterance (up to
+``max_frames``), detect faces with the facenet-style eager MTCNN (``export.mtcnn_torch.TorchMTCNN``),
+keep the most confident face (the reference's choice), crop it and area-resize to 160x160, scale
+to [-1, 1), subtract the first face (neutral normalisation), then the torch VL2E forward on the
+text padded to ``text_max_tokens`` (256) and the faces padded to ``max_frames`` (100) slots:
+InceptionResnetV1 on the real frames, the RoBERTa/MiniLM text encoder, the fusion head.
+
+The torch model is rebuilt exactly as the exporter built the bundle (the default and paper-size
+sources are deterministic: seed 0), and :meth:`TorchBaseline.parity` checks it against the
+bundle's fp32 ONNX graphs so the report can show that both sides really run the same weights.
+Bundles from a user checkpoint are not rebuilt here (``BaselineUnavailable``).
+
+Needs the export extra (torch, transformers); torch threads are pinned with
+``torch.set_num_threads``.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Optional, Sequence
+
+import cv2
+import numpy as np
+
+from ..runtime.errors import UGotMeError
+from ..runtime.manifest import Manifest
+from ..runtime.text import pad_batch
+from .dialogue import DialogueText, tokens_of_length
+from .report import Row, latency_row
+from .stages import OrtStages, StageInputs
+from .stats import TimingPlan, time_calls
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TorchBaseline", "BaselineUnavailable", "pin_torch_threads"]
+
+_SOURCES = {"ugotme-default": "default", "ugotme-paper-size": "paper_size"}
+
+
+class BaselineUnavailable(UGotMeError, RuntimeError):
+    """The torch model of this bundle cannot be rebuilt here (no torch, or a user checkpoint)."""
+
+
+def pin_torch_threads(threads: int) -> dict[str, int]:
+    """torch.set_num_threads(threads) and one inter-op thread (where still allowed)."""
+    import torch  # noqa: PLC0415
+
+    torch.set_num_threads(int(threads))
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # only allowed before the first parallel work; keep what is set
+        pass
+    return {"torch_intra_op_threads": torch.get_num_threads(),
+            "torch_inter_op_threads": torch.get_num_interop_threads()}
+
+
+@dataclass
+class TurnSplit:
+    """Milliseconds of one baseline turn by part."""
+
+    decode_detect_crop_ms: float
+    model_ms: float  # VL2E forward: face encoder + text encoder + fusion
+    faces: int
+
+
+class TorchBaseline:
+    """The torch VL2E of a bundle plus TorchMTCNN (see the module docstring)."""
+
+    def __init__(self, model: Any, manifest: Manifest, label: str) -> None:
+        from ..export.mtcnn_torch import TorchMTCNN  # noqa: PLC0415
+
+        self.model = model.eval()
+        self.manifest = manifest
+        self.label = label
+        self.mtcnn = TorchMTCNN(config=manifest.detector)
+        self.config = model.config
+
+    @classmethod
+    def from_bundle(cls, bundle_dir: Path, label: str, meld_dir: Optional[Path]) -> "TorchBaseline":
+        """Rebuild the exporter's torch model for a default or paper-size bundle."""
+        try:
+            import torch  # noqa: F401,PLC0415
+
+            from ..export.bundle_writer import ExportOptions, _load_source  # noqa: PLC0415
+        except ImportError as exc:
+            raise BaselineUnavailable(f"the PyTorch baseline needs the export extra: {exc}") from exc
+        manifest = Manifest.load(Path(bundle_dir))
+        source = _SOURCES.get(manifest.bundle_name)
+        if source is None:
+            raise BaselineUnavailable(
+                f"bundle {manifest.bundle_name!r}: only the default and paper-size bundles can be rebuilt in "
+                "torch here (a checkpoint bundle's weights live in the user's checkpoint)")
+        with tempfile.TemporaryDirectory(prefix="ugotme-baseline-") as tmp:
+            opts = ExportOptions(out=Path(tmp) / "unused", variant=manifest.fusion.variant,
+                                 padding=manifest.fusion.padding, meld_dir=meld_dir, **{source: True})
+            t0 = time.perf_counter()
+            src = _load_source(opts, meld_dir, Path(tmp))
+            log.info("baseline: rebuilt the %s torch model in %.1f s", source, time.perf_counter() - t0)
+        return cls(src.model, manifest, label)
+
+    # --- same weights? ----------------------------------------------------------------------
+    def parity(self, ours: OrtStages, inputs: StageInputs) -> dict[str, float]:
+        """Max |torch - onnx fp32| of text states, face embeddings and fusion logits on real inputs."""
+        import torch  # noqa: PLC0415
+
+        from ..runtime.face_encoder import FaceEncoder  # noqa: PLC0415
+        from ..runtime.fusion import Fusion, pad_faces  # noqa: PLC0415
+        from ..runtime.manifest import ROLE_FACE, ROLE_FUSION, ROLE_TEXT  # noqa: PLC0415
+        from ..runtime.text_encoder import TextEncoder  # noqa: PLC0415
+
+        m = self.manifest
+        ids = tokens_of_length(ours.tokenizer, inputs.text, 32)
+        mask = np.ones_like(ids)
+        faces = inputs.faces[:4]
+        with torch.no_grad():
+            t_states = self.model.text_states(torch.from_numpy(ids), torch.from_numpy(mask)).numpy()
+            t_emb = self.model.face_embeddings(torch.from_numpy(faces)).numpy()
+        o_states = TextEncoder(ours.session(ROLE_TEXT, "fp32"), m.graphs[ROLE_TEXT]).encode(ids, mask)
+        o_emb = FaceEncoder(ours.session(ROLE_FACE, "fp32"), m.graphs[ROLE_FACE]).encode(faces)
+        face_emb, face_mask = pad_faces(o_emb, m.fusion)
+        o_logits = Fusion(ours.session(ROLE_FUSION, "fp32"), m.graphs[ROLE_FUSION], m.fusion).logits(
+            o_states, mask, face_emb, face_mask)
+        with torch.no_grad():
+            t_logits = self.model.fusion()(torch.from_numpy(o_states), torch.from_numpy(mask),
+                                           torch.from_numpy(face_emb), torch.from_numpy(face_mask)).numpy()
+        for role in (ROLE_TEXT, ROLE_FACE, ROLE_FUSION):
+            ours.release(role)
+        return {"text_states_max_abs_diff": float(np.abs(t_states - o_states).max()),
+                "face_embeddings_max_abs_diff": float(np.abs(t_emb - o_emb).max()),
+                "fusion_logits_max_abs_diff": float(np.abs(t_logits - o_logits).max())}
+
+    # --- stage rows (torch side of each ours/torch pair) ---------------------------------------
+    def stage_rows(self, inputs: StageInputs, plan: TimingPlan, text_lengths: Sequence[int],
+                   face_batches: Sequence[int], tokenizer: Any) -> Iterator[Row]:
+        import torch  # noqa: PLC0415
+
+        for name, images in inputs.images_bgr.items():
+            rgbs = [np.ascontiguousarray(im[:, :, ::-1]) for im in images]
+            state = {"i": 0}
+
+            def detect() -> object:
+                state["i"] += 1
+                return self.mtcnn.detect(rgbs[state["i"] % len(rgbs)])
+            yield latency_row(f"mtcnn {name} torch-eager", "stage", time_calls(detect, plan), self.label,
+                              "TorchMTCNN (facenet-style eager), RGB input prepared beforehand")
+        with torch.no_grad():
+            for b in face_batches:
+                batch = torch.from_numpy(np.ascontiguousarray(inputs.faces[:b]))
+                samples = time_calls(lambda: self.model.face_embeddings(batch), plan)
+                yield latency_row(f"face_encoder b{b} torch per face", "stage", [s / b for s in samples],
+                                  self.label, f"InceptionResnetV1 eager, batch of {b}; ms per face", batch=b)
+            for t in text_lengths:
+                if t > self.manifest.text.max_tokens:
+                    continue
+                ids = torch.from_numpy(tokens_of_length(tokenizer, inputs.text, t))
+                mask = torch.ones_like(ids)
+                yield latency_row(f"text_encoder {t} tok torch", "stage",
+                                  time_calls(lambda: self.model.text_states(ids, mask), plan), self.label,
+                                  "eager, batch 1, real text", tokens=t)
+
+    # --- the reference-style turn --------------------------------------------------------------
+    def end_of_turn(self, jpegs: Sequence[bytes], ids: np.ndarray) -> tuple[np.ndarray, TurnSplit]:
+        """One turn computed at its end. jpegs: the utterance's frames (JPEG bytes, first
+        ``max_frames`` used); ids: (T,) int64 unpadded prompt. Returns (7,) logits and the split."""
+        import torch  # noqa: PLC0415
+        import torch.nn.functional as F  # noqa: PLC0415
+
+        cfg = self.config
+        face_cfg = self.manifest.face
+        size = int(face_cfg.crop_size)
+        t0 = time.perf_counter()
+        crops = []
+        with torch.no_grad():
+            for data in jpegs[:cfg.max_frames]:
+                bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+                rgb = np.ascontiguousarray(bgr[:, :, ::-1])
+                boxes, probs, _ = self.mtcnn.detect(rgb)
+                if len(boxes) == 0:
+                    continue
+                x1, y1, x2, y2 = boxes[int(np.argmax(probs))]  # the reference keeps the most confident
+                h, w = rgb.shape[:2]
+                x0, y0 = int(max(x1, 0)), int(max(y1, 0))
+                x3, y3 = int(min(x2, w)), int(min(y2, h))
+                if x3 <= x0 or y3 <= y0:
+                    continue
+                img = torch.from_numpy(rgb[y0:y3, x0:x3]).permute(2, 0, 1)[None].float()
+                face = F.interpolate(img, size=(size, size), mode="area")[0]
+                crops.append((face - face_cfg.pixel_offset) * face_cfg.pixel_scale)
+            t1 = time.perf_counter()
+            slots = cfg.max_frames
+            vision = torch.zeros(1, slots, 3, size, size)
+            vmask = torch.zeros(1, slots, dtype=torch.long)
+            if crops:
+                stacked = torch.stack(crops)
+                if face_cfg.neutral_normalisation == "delta_first_face":
+                    stacked = stacked - stacked[0:1]
+                vision[0, :len(crops)] = stacked
+                vmask[0, :len(crops)] = 1
+            padded, _ = pad_batch([ids[-cfg.text_max_tokens:]], cfg.text_max_tokens, cfg.pad_id)
+            logits = self.model(torch.from_numpy(padded), vision, vmask)[0].numpy()
+        t2 = time.perf_counter()
+        return logits, TurnSplit((t1 - t0) * 1e3, (t2 - t1) * 1e3, len(crops))
+
+    def turn_rows(self, jpegs: Sequence[bytes], size_name: str, text: DialogueText, ours: OrtStages,
+                  plan: TimingPlan) -> list[Row]:
+        """Rows of the end-of-turn baseline (whole turn, and its two parts)."""
+        ids = ours.prompt_ids(text)
+        splits: list[TurnSplit] = []
+        samples = time_calls(lambda: splits.append(self.end_of_turn(jpegs, ids)[1]), plan)
+        splits = splits[-len(samples):]
+        n = min(len(jpegs), self.config.max_frames)
+        note = (f"{n} JPEG frames {size_name} decoded+detected+encoded at turn end, "
+                f"text padded to {self.config.text_max_tokens} (real {len(ids)}), {self.config.max_frames} "
+                f"face slots; torch eager")
+        whole = latency_row("turn baseline (end of turn, torch eager)", "baseline", samples, self.label, note,
+                            faces=splits[-1].faces if splits else 0)
+        return [whole,
+                latency_row("  baseline part: decode+MTCNN+crop", "baseline",
+                            [s.decode_detect_crop_ms for s in splits], self.label, f"{n} frames"),
+                latency_row("  baseline part: VL2E forward", "baseline", [s.model_ms for s in splits],
+                            self.label, "face encoder on the real frames + text encoder + fusion")]
+

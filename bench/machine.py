@@ -1,0 +1,84 @@
+"""What a benchmark ran on: CPU model and cores, load, library versions, thread settings."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import logging
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+__all__ = ["machine_info", "load_average", "versions", "peak_rss_mb", "rss_mb"]
+
+_DISTS = ("ugotme", "numpy", "onnxruntime", "opencv-python-headless", "tokenizers", "pyzmq", "torch",
+          "transformers", "onnx", "facenet-pytorch")
+
+
+def cpu_model() -> str:
+    """The ``model name`` line of /proc/cpuinfo (platform.processor() elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def load_average() -> tuple[float, float, float]:
+    try:
+        return os.getloadavg()
+    except OSError:
+        return (float("nan"),) * 3
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for dist in _DISTS:
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model, logical cores (all and usable by this process), memory, OS, load averages."""
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count() or 0
+    mem_total = 0.0
+    try:
+        for line in Path("/proc/meminfo").read_text(encoding="utf-8").splitlines():
+            if line.startswith("MemTotal:"):
+                mem_total = int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return {"cpu_model": cpu_model(), "logical_cores": os.cpu_count() or 0, "usable_cores": usable,
+            "memory_mb": round(mem_total, 1), "platform": platform.platform(),
+            "load_average_1_5_15": [round(x, 2) for x in load_average()]}
+
+
+def _status_kb(pid: int, key: str) -> float:
+    """A ``VmRSS``/``VmHWM`` field of /proc/PID/status in kB (Linux); NaN where unavailable."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text(encoding="utf-8").splitlines():
+            if line.startswith(key + ":"):
+                return float(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return float("nan")
+
+
+def rss_mb(pid: int) -> float:
+    """Resident set size of process ``pid`` now, in MB (1e6 bytes)."""
+    return _status_kb(pid, "VmRSS") * 1024 / 1e6
+
+
+def peak_rss_mb(pid: int) -> float:
+    """Peak resident set size (VmHWM) of process ``pid`` since it started, in MB (1e6 bytes)."""
+    return _status_kb(pid, "VmHWM") * 1024 / 1e6

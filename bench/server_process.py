@@ -1,0 +1,54 @@
+"""The server under test, as its own process: ``python -m ugotme.bench.server_process BUNDLE``.
+
+It opens the bundle in a runtime Engine, serves it with the native protocol on 127.0.0.1 (free
+ports), prints one JSON line to stdout -- ``{"frame_port", "turn_port", "pid", "threads": {name:
+native thread id}}`` -- and serves until its stdin closes (the benchmark holds the pipe), so its
+memory and CPU can be read from outside (``/proc/PID``) without the benchmark's own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import threading
+from pathlib import Path
+from typing import Optional, Sequence
+
+log = logging.getLogger(__name__)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m ugotme.bench.server_process")
+    parser.add_argument("bundle", type=Path)
+    parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "int8"])
+    parser.add_argument("--turn-threads", type=int, default=2)
+    parser.add_argument("--vision-threads", type=int, default=1)
+    parser.add_argument("--log-level", default="WARNING")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
+                        format="%(asctime)s server %(levelname)s %(name)s: %(message)s")
+
+    import os  # noqa: PLC0415
+
+    from ..runtime.engine import Engine, EngineOptions  # noqa: PLC0415
+    from ..server.server import Server, ServerOptions  # noqa: PLC0415
+
+    engine = Engine.from_bundle(args.bundle, EngineOptions(precision=args.precision,
+                                                           turn_threads=args.turn_threads,
+                                                           vision_threads=args.vision_threads))
+    server = Server(engine, ServerOptions(host="127.0.0.1", frame_port=0, turn_port=0)).start()
+    try:
+        threads = {t.name: t.native_id for t in threading.enumerate() if t.native_id is not None}
+        print(json.dumps({"frame_port": server.frame_port, "turn_port": server.turn_port,
+                          "pid": os.getpid(), "threads": threads}), flush=True)
+        sys.stdin.read()  # until the benchmark closes the pipe
+    finally:
+        server.stop()
+        engine.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,342 @@
+"""End to end through the real server: 1280x720 JPEG frames stream at 25 FPS over loopback while
+turns come every few seconds; the turn round trip is timed at the client.
+
+The server runs as its own process (``server_process.py``) so that its CPU time, per-thread CPU
+(the vision worker, the frame receiver) and memory (``/proc/PID``: VmRSS now, VmHWM peak) are its
+own. The client is the robot side of the native protocol (``robot_client.link.NativeLink``): a
+streaming thread sends pre-encoded scene frames on the PUSH socket; the main thread sends turns
+(real dialogue text, each turn's window = the last ``turn_seconds`` of frames) on the DEALER
+socket and waits for each reply.
+
+Phases: ``idle_seconds`` of streaming alone (can the vision worker keep up with 25 FPS, and at
+what CPU share?), ``warmup_turns`` untimed turns, ``turns`` timed turns, then optionally a soak
+(``soak_minutes``) with RSS sampled every ``rss_every_s``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import selectors
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+from .dialogue import DialogueText
+from .frames import jpeg_frames
+from .machine import peak_rss_mb, rss_mb
+from .report import Row, latency_row, value_row
+
+log = logging.getLogger(__name__)
+
+__all__ = ["StreamOptions", "ServerProcess", "run_stream", "StreamError"]
+
+TIMING_KEYS = ("vision_wait_ms", "vision_tail_ms", "tokenize_ms", "text_encoder_ms", "fusion_ms",
+               "policy_ms", "total_ms", "queue_ms", "server_ms")
+
+
+class StreamError(RuntimeError):
+    """The server process failed to start or died during the run."""
+
+
+@dataclass(frozen=True)
+class StreamOptions:
+    fps: float = 25.0
+    width: int = 1280
+    height: int = 720
+    distinct_frames: int = 50  # one sway cycle of the scene (2 s at 25 FPS), cycled
+    turn_seconds: float = 4.0  # utterance window: 100 frames at 25 FPS
+    idle_seconds: float = 8.0
+    warmup_turns: int = 2
+    turns: int = 20
+    soak_minutes: float = 0.0
+    rss_every_s: float = 5.0
+    precision: str = "auto"
+    start_timeout_s: float = 600.0
+    turn_timeout_s: float = 60.0
+
+
+class ServerProcess:
+    """``python -m ugotme.bench.server_process`` as a child process (see the module docstring)."""
+
+    def __init__(self, bundle: Path, precision: str, log_file: Optional[Path] = None,
+                 start_timeout_s: float = 600.0) -> None:
+        cmd = [sys.executable, "-m", "ugotme.bench.server_process", str(bundle), "--precision", precision]
+        self._log = open(log_file, "ab") if log_file else subprocess.DEVNULL  # noqa: SIM115
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log)
+        try:
+            self.info = self._ready(start_timeout_s)
+        except BaseException:
+            self.close()
+            raise
+        self.pid: int = int(self.info["pid"])
+        self.threads: dict[str, int] = dict(self.info.get("threads", {}))
+
+    def _ready(self, timeout: float) -> dict[str, Any]:
+        sel = selectors.DefaultSelector()
+        assert self.proc.stdout is not None  # Popen(stdout=PIPE) always sets it
+        sel.register(self.proc.stdout, selectors.EVENT_READ)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise StreamError(f"server process exited with {self.proc.returncode} before it was ready")
+            if sel.select(timeout=0.5):
+                line = self.proc.stdout.readline()
+                if not line:
+                    continue
+                return json.loads(line)
+        raise StreamError(f"server process not ready within {timeout:.0f} s")
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def close(self) -> None:
+        if self.proc.stdin is not None and not self.proc.stdin.closed:
+            try:
+                self.proc.stdin.close()
+            except OSError:
+                pass
+        try:
+            self.proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            log.warning("server process %d did not stop; killing it", self.proc.pid)
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+        if self._log is not subprocess.DEVNULL:
+            self._log.close()
+
+    def __enter__(self) -> "ServerProcess":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class _Streamer:
+    """Sends frames at ``fps`` on its own thread; never blocks (a refused frame is counted)."""
+
+    link: Any
+    frames: list[bytes]
+    fps: float
+    width: int
+    height: int
+    sent: int = 0
+    refused: int = 0
+    late: int = 0
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _thread: Optional[threading.Thread] = None
+
+    def start(self) -> "_Streamer":
+        self._thread = threading.Thread(target=self._loop, name="bench-camera", daemon=True)
+        self._thread.start()
+        return self
+
+    def _loop(self) -> None:
+        period = 1.0 / self.fps
+        next_t = time.monotonic()
+        i = 0
+        while not self._stop.is_set():
+            ok = self.link.send_frame(self.frames[i % len(self.frames)], time.time(), "jpeg",
+                                      self.width, self.height)
+            self.sent += int(ok)
+            self.refused += int(not ok)
+            i += 1
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            elif delay < -period:
+                self.late += 1
+                next_t = time.monotonic()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+
+
+@dataclass
+class _CpuSnap:
+    wall: float
+    process: float
+    threads: dict[int, float]
+    engine: dict[str, Any]
+
+
+def _cpu_snap(proc: Any, link: Any) -> _CpuSnap:
+    times = proc.cpu_times()
+    threads = {t.id: t.user_time + t.system_time for t in proc.threads()}
+    return _CpuSnap(time.monotonic(), times.user + times.system, threads, dict(link.stats().engine))
+
+
+def _shares(a: _CpuSnap, b: _CpuSnap, tids: dict[str, int]) -> dict[str, float]:
+    wall = max(b.wall - a.wall, 1e-9)
+    out = {"server_process_cores": (b.process - a.process) / wall, "wall_s": wall}
+    for name, tid in tids.items():
+        if tid in a.threads and tid in b.threads:
+            out[f"thread {name} cores"] = (b.threads[tid] - a.threads[tid]) / wall
+    for key in ("frames_received", "frames_decoded", "frames_strided", "frames_dropped", "frames_tail",
+                "decode_errors", "faces_found", "faces_reused", "faces_encoded_tail"):
+        if key in b.engine:
+            out[key] = float(b.engine.get(key, 0) - a.engine.get(key, 0))
+    out["decoded_fps"] = out.get("frames_decoded", 0.0) / wall
+    out["received_fps"] = out.get("frames_received", 0.0) / wall
+    return out
+
+
+def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOptions,
+               log_file: Optional[Path] = None) -> tuple[list[Row], dict[str, Any]]:
+    """Start the server on ``bundle``, stream, send turns; returns rows and the raw figures."""
+    import psutil  # noqa: PLC0415 (bench extra)
+
+    from ..robot_client.link import LinkOptions, NativeLink  # noqa: PLC0415
+
+    frames = jpeg_frames(options.width, options.height, options.distinct_frames)
+    size = f"{options.width}x{options.height}"
+    raw: dict[str, Any] = {"bundle": str(bundle), "precision": options.precision, "frame_size": size,
+                           "fps": options.fps, "turn_seconds": options.turn_seconds,
+                           "jpeg_bytes_mean": sum(map(len, frames)) / len(frames)}
+    rows: list[Row] = []
+    t_start = time.monotonic()
+    with ServerProcess(bundle, options.precision, log_file, options.start_timeout_s) as server:
+        raw["server_start_s"] = time.monotonic() - t_start
+        raw["rss_after_start_mb"] = rss_mb(server.pid)
+        proc = psutil.Process(server.pid)
+        tids = {k: v for k, v in server.threads.items() if k in ("ugotme-vision", "ugotme-frames")}
+        link = NativeLink(LinkOptions(frame_port=int(server.info["frame_port"]),
+                                      turn_port=int(server.info["turn_port"]),
+                                      timeout_s=options.turn_timeout_s))
+        streamer = _Streamer(link, frames, options.fps, options.width, options.height)
+        try:
+            info = link.describe(timeout_s=30)
+            raw["server_bundle_version"] = info.bundle_version
+            streamer.start()
+            time.sleep(min(2.0, options.idle_seconds))  # let the worker reach steady state
+            a = _cpu_snap(proc, link)
+            time.sleep(options.idle_seconds)
+            b = _cpu_snap(proc, link)
+            raw["idle_streaming"] = _shares(a, b, tids)
+
+            turns = _TurnDriver(link, text, options)
+            turns.run(options.warmup_turns, record=False)
+            a = _cpu_snap(proc, link)
+            turns.run(options.turns, record=True, server=server)
+            b = _cpu_snap(proc, link)
+            raw["streaming_with_turns"] = _shares(a, b, tids)
+            raw["rss_after_turns_mb"] = rss_mb(server.pid)
+            if options.soak_minutes > 0:
+                raw["soak"] = turns.soak(options.soak_minutes * 60.0, server, options.rss_every_s)
+            raw["peak_rss_mb"] = peak_rss_mb(server.pid)
+            raw["rss_end_mb"] = rss_mb(server.pid)
+            raw["client"] = {"frames_sent": streamer.sent, "frames_refused": streamer.refused,
+                             "schedule_slips": streamer.late}
+            raw["turns"] = turns.records
+            raw["server_stats_end"] = _plain(link.stats())
+        finally:
+            streamer.stop()
+            link.close()
+        if not server.alive():
+            raise StreamError("the server process died during the run")
+    rows.extend(_rows(label, size, raw, options))
+    return rows, raw
+
+
+def _plain(msg: Any) -> dict[str, Any]:
+    import dataclasses  # noqa: PLC0415
+
+    return {k: v for k, v in dataclasses.asdict(msg).items()}
+
+
+class _TurnDriver:
+    """Sends one turn every ``turn_seconds`` (window = the last ``turn_seconds`` of frames)."""
+
+    def __init__(self, link: Any, text: DialogueText, options: StreamOptions) -> None:
+        self.link = link
+        self.options = options
+        self.script = text.turns()
+        self.pos = 0
+        self.dialogue = -1
+        self.records: list[dict[str, Any]] = []
+        self.last_end = time.time()
+
+    def _one(self, record: bool) -> float:
+        d, utt = self.script[self.pos % len(self.script)]
+        self.pos += 1
+        if d != self.dialogue:
+            self.link.reset()
+            self.dialogue = d
+        wait = self.last_end + self.options.turn_seconds - time.time()
+        if wait > 0:
+            time.sleep(wait)
+        end = time.time()
+        t0 = time.perf_counter()
+        reply = self.link.turn(utt, end=end, start=end - self.options.turn_seconds)
+        rtt = (time.perf_counter() - t0) * 1e3
+        self.last_end = end
+        if record:
+            self.records.append({"rtt_ms": rtt, "timings": dict(reply.timings), "face_frames": reply.face_frames,
+                                 "frames_in_window": reply.frames_in_window,
+                                 "frames_skipped": reply.frames_skipped, "used_faces": reply.used_faces,
+                                 "chars": len(utt)})
+        return rtt
+
+    def run(self, n: int, record: bool, server: Optional[ServerProcess] = None) -> None:
+        for _ in range(n):
+            self._one(record)
+            if server is not None and not server.alive():
+                raise StreamError("the server process died")
+
+    def soak(self, seconds: float, server: ServerProcess, every_s: float) -> dict[str, Any]:
+        t0 = time.monotonic()
+        samples = [(0.0, rss_mb(server.pid))]
+        rtts = []
+        next_sample = t0 + every_s
+        while time.monotonic() - t0 < seconds:
+            rtts.append(self._one(record=False))
+            if not server.alive():
+                raise StreamError("the server process died during the soak")
+            if time.monotonic() >= next_sample:
+                samples.append((time.monotonic() - t0, rss_mb(server.pid)))
+                next_sample += every_s
+        samples.append((time.monotonic() - t0, rss_mb(server.pid)))
+        return {"seconds": time.monotonic() - t0, "turns": len(rtts), "rss_samples_mb": samples,
+                "rss_growth_mb": samples[-1][1] - samples[0][1], "rtt_ms": rtts}
+
+
+def _rows(label: str, size: str, raw: dict[str, Any], options: StreamOptions) -> list[Row]:
+    rows: list[Row] = []
+    recs = raw["turns"]
+    faces = [r["face_frames"] for r in recs]
+    windows = [r["frames_in_window"] for r in recs]
+    rows.append(latency_row(f"turn end -> command, streaming {size}@{options.fps:g}", "e2e",
+                            [r["rtt_ms"] for r in recs], label,
+                            f"client round trip over loopback, precision {options.precision}; faces/turn "
+                            f"{min(faces, default=0)}-{max(faces, default=0)} of {min(windows, default=0)}-"
+                            f"{max(windows, default=0)} frames in window"))
+    for key in TIMING_KEYS:
+        vals = [r["timings"][key] for r in recs if key in r["timings"]]
+        if vals and key != "total_ms":
+            rows.append(latency_row(f"  server part: {key[:-3]}", "e2e", vals, label, "from the reply's timings"))
+    for phase, name in (("idle_streaming", "streaming only"), ("streaming_with_turns", "streaming + turns")):
+        s = raw[phase]
+        rows.append(value_row(f"{name}: frames decoded per s", "stream", s["decoded_fps"], "FPS", label,
+                              f"received {s['received_fps']:.1f}/s; strided {s.get('frames_strided', 0):.0f}, "
+                              f"dropped {s.get('frames_dropped', 0):.0f}, at turn end {s.get('frames_tail', 0):.0f} "
+                              f"over {s['wall_s']:.0f} s", **s))
+        rows.append(value_row(f"{name}: server CPU", "stream", s["server_process_cores"], "cores", label,
+                              f"vision worker thread {s.get('thread ugotme-vision cores', float('nan')):.2f} cores, "
+                              f"frame receiver {s.get('thread ugotme-frames cores', float('nan')):.2f}"))
+    rows.append(value_row("server peak RSS", "memory", raw["peak_rss_mb"], "MB", label,
+                          f"VmHWM; RSS after start {raw['rss_after_start_mb']:.0f} MB, at end {raw['rss_end_mb']:.0f} MB"))
+    if "soak" in raw:
+        soak = raw["soak"]
+        rows.append(value_row(f"RSS growth over {soak['seconds'] / 60:.1f} min soak", "memory",
+                              soak["rss_growth_mb"], "MB", label,
+                              f"{soak['turns']} turns while streaming; RSS {soak['rss_samples_mb'][0][1]:.0f} -> "
+                              f"{soak['rss_samples_mb'][-1][1]:.0f} MB"))
+    return rows

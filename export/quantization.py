@@ -1,0 +1,83 @@
+"""Static QDQ int8 quantization of CNN graphs with real calibration inputs, and a latency probe.
+
+Static (calibrated) QDQ int8 is what makes the CNNs faster here; dynamic int8 quantizes
+activations at run time and is about 5x slower than fp32 on these convolutions (DESIGN.md 4), so
+it is never used for CNNs.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import onnxruntime as ort
+from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat,
+                                      QuantType, quantize_static)
+from onnxruntime.quantization.shape_inference import quant_pre_process
+
+from ugotme.runtime.sessions import SessionOptions, make_session
+
+log = logging.getLogger(__name__)
+
+
+class ArrayCalibrationReader(CalibrationDataReader):
+    """Feeds one array per calibration step to the graph input ``input_name``."""
+
+    def __init__(self, input_name: str, arrays: Iterable[np.ndarray]) -> None:
+        self._feeds = iter([{input_name: np.ascontiguousarray(a, dtype=np.float32)} for a in arrays])
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self._feeds, None)
+
+
+def quantize_static_qdq(fp32_path: Path, int8_path: Path, input_name: str,
+                        calibration: Sequence[np.ndarray], *, per_channel: bool = True,
+                        preprocess: bool = True) -> Path:
+    """Write a static QDQ int8 copy of ``fp32_path`` calibrated (MinMax) on ``calibration``.
+
+    ``calibration``: real inputs in the graph's own layout and normalisation (each one run).
+    ``preprocess`` runs onnxruntime's ``quant_pre_process`` first (shape inference and graph
+    optimisation such as Conv+BatchNorm folding), which onnxruntime recommends before quantizing.
+    Weights are int8 per output channel; activations int8 (S8S8, the recommended QDQ setting).
+    """
+    if not calibration:
+        raise ValueError("static quantization needs at least one calibration input")
+    fp32_path, int8_path = Path(fp32_path), Path(int8_path)
+    with tempfile.TemporaryDirectory(prefix="ugotme-quant-") as tmp:
+        source = fp32_path
+        if preprocess:
+            source = Path(tmp) / "pre.onnx"
+            quant_pre_process(str(fp32_path), str(source), skip_symbolic_shape=False)
+        quantize_static(
+            str(source), str(int8_path), ArrayCalibrationReader(input_name, calibration),
+            quant_format=QuantFormat.QDQ, per_channel=per_channel,
+            activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+            calibrate_method=CalibrationMethod.MinMax,
+            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
+    log.info("quantized %s -> %s (%.2f MB)", fp32_path.name, int8_path.name,
+             int8_path.stat().st_size / 1e6)
+    return int8_path
+
+
+def median_latency_ms(path: Path, feeds: dict[str, np.ndarray], threads: int,
+                      repeats: int = 20, warmup: int = 3) -> float:
+    """Median wall time of one ``session.run`` in ms (explicit threads, spinning off)."""
+    sess = make_session(Path(path), SessionOptions(intra_op_threads=threads))
+    for _ in range(warmup):
+        sess.run(None, feeds)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sess.run(None, feeds)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def session_outputs(path: Path, feeds: dict[str, np.ndarray], threads: int = 1) -> list[np.ndarray]:
+    """Outputs of one run (a fresh session; used by gates)."""
+    sess: ort.InferenceSession = make_session(Path(path), SessionOptions(intra_op_threads=threads))
+    return sess.run(None, feeds)

@@ -1,0 +1,186 @@
+"""CLI: ``ugotme train``, ``ugotme extract-faces``, ``ugotme eval``.
+
+Each parses its arguments into an options dataclass and calls the library; torch is imported only
+inside ``train`` (``eval`` and ``extract-faces`` run on the torch-free runtime).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    _register_train(sub)
+    _register_extract(sub)
+    _register_eval(sub)
+
+
+# --- train -------------------------------------------------------------------------------------
+
+def _register_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train", help="train VL2E on MELD (paper recipe or a CPU-sized run)",
+        description="Train VL2E on MELD transcripts (and face sequences from extract-faces). The best "
+                    "dev weighted-F1 model is written to --out in our checkpoint format; a training "
+                    "state <out>.state.pt after each epoch makes the run resumable (--resume). "
+                    "Preset 'paper' is the reference recipe (GPU-sized: all 415 M parameters at lr "
+                    "4e-7, 20 epochs); 'cpu' freezes the text encoder below its top layers (cached "
+                    "once), uses a narrow fusion head and bfloat16 autocast. Explicit flags override "
+                    "the preset.")
+    p.add_argument("--meld", required=True, type=Path, help="folder with {train,dev}_sent_emo.csv")
+    p.add_argument("--text-encoder", required=True, type=Path,
+                   help="local Hugging Face model folder of the text encoder (e.g. MiniLM)")
+    p.add_argument("--out", required=True, type=Path, help="checkpoint file to write (best dev model)")
+    p.add_argument("--faces", type=Path, default=None,
+                   help="face sequences from `ugotme extract-faces` (without: text only, face mask 0)")
+    p.add_argument("--preset", choices=["paper", "cpu"], default="cpu")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--accumulation", type=int, help="gradient accumulation steps")
+    p.add_argument("--lr", type=float, help="learning rate of the pretrained parameters")
+    p.add_argument("--lr-new", type=float, help="learning rate of the new (fusion) layers")
+    p.add_argument("--weight-decay", type=float)
+    p.add_argument("--warmup", type=float, help="warm-up fraction of the optimizer steps")
+    p.add_argument("--grad-clip", type=float)
+    p.add_argument("--seed", type=int, default=42)
+    p.add_argument("--train-text-layers", type=int,
+                   help="train only the top N text-encoder layers (the rest is frozen and its states "
+                        "cached once); -1 trains all (no cache, much slower on CPU)")
+    p.add_argument("--train-face-encoder", action=argparse.BooleanOptionalAction, default=None)
+    p.add_argument("--variant", choices=["reference", "masked"],
+                   help="reference: padding-dependent as the paper's code (needs --padding exact); "
+                        "masked: key-padding masks everywhere, dynamic lengths are exact")
+    p.add_argument("--padding", choices=["dynamic", "exact"])
+    p.add_argument("--hidden", type=int, help="fusion width")
+    p.add_argument("--heads", type=int)
+    p.add_argument("--ffn", type=int)
+    p.add_argument("--vision-layers", type=int)
+    p.add_argument("--cross-layers", type=int)
+    p.add_argument("--dropout", type=float)
+    p.add_argument("--max-tokens", type=int)
+    p.add_argument("--context-turns", type=int)
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
+                   help="bfloat16 autocast (fast on CPUs with AMX/AVX512-BF16; fp32 master weights)")
+    p.add_argument("--limit-dialogues", type=int, default=0,
+                   help="use only the first N dialogues of each split (smoke runs, tests)")
+    p.add_argument("--threads", type=int, default=2,
+                   help="torch threads (on a 2-core machine shared with other jobs, 1 is faster)")
+    p.add_argument("--log-every", type=int, default=50, help="optimizer steps between progress lines")
+    p.add_argument("--resume", action="store_true", help="continue from <out>.state.pt")
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from .train import TrainError, options_for_preset, train
+
+    overrides = {k: getattr(args, k) for k in (
+        "epochs", "batch_size", "accumulation", "lr", "lr_new", "weight_decay", "warmup", "grad_clip",
+        "train_text_layers", "train_face_encoder", "variant", "padding", "hidden", "heads", "ffn",
+        "vision_layers", "cross_layers", "dropout", "max_tokens", "context_turns", "bf16")}
+    try:
+        opts = options_for_preset(
+            args.preset, meld_dir=str(args.meld), text_encoder_dir=str(args.text_encoder),
+            out=str(args.out), faces_dir=str(args.faces or ""), seed=args.seed,
+            limit_dialogues=args.limit_dialogues, threads=args.threads, log_every=args.log_every,
+            resume=args.resume, command=shlex.join(["ugotme"] + sys.argv[1:]), **overrides)
+        result = train(opts)
+    except TrainError as exc:
+        log.error("%s", exc)
+        return 2
+    for h in result.history:
+        log.info("epoch %d: loss %.4f dev w-F1 %.2f (%.0f s)", h.epoch, h.train_loss, h.dev_weighted_f1,
+                 h.seconds)
+    log.info("best dev w-F1 %.2f (epoch %d) -> %s", result.best_dev_weighted_f1, result.best_epoch,
+             result.checkpoint)
+    return 0
+
+
+# --- extract-faces -----------------------------------------------------------------------------
+
+def _register_extract(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "extract-faces", help="store each MELD clip's active-speaker face sequence for training",
+        description="For MELD-style clips (dia{D}_utt{U}.mp4), run the bundle's MTCNN detector, the "
+                    "active-speaker rule and the face crop, and write one <clip>.npz per clip "
+                    "(uint8 RGB crops, no pickle). Torch-free.")
+    p.add_argument("--videos", required=True, type=Path, help="folder of dia{D}_utt{U}.mp4 clips")
+    p.add_argument("--out", required=True, type=Path, help="folder for the .npz face sequences")
+    p.add_argument("--bundle", required=True, type=Path, help="an exported bundle (its MTCNN graphs)")
+    p.add_argument("--max-frames", type=int, default=None, help="default: the manifest's (100)")
+    p.add_argument("--stride", type=int, default=1, help="use every n-th video frame")
+    p.add_argument("--detect-max-side", type=int, default=640,
+                   help="detect on a copy shrunk to this longer side (0: full size); crops come from "
+                        "the full frame. Faster; misses faces smaller than ~40 px in 720p.")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=_run_extract)
+
+
+def _run_extract(args: argparse.Namespace) -> int:
+    from ugotme.runtime.errors import UGotMeError
+
+    from .faces_extract import ExtractOptions, extract_folder
+
+    try:
+        summary = extract_folder(ExtractOptions(
+            videos_dir=args.videos, out_dir=args.out, bundle_dir=args.bundle, max_frames=args.max_frames,
+            stride=args.stride, detect_max_side=args.detect_max_side or None, threads=args.threads,
+            overwrite=args.overwrite))
+    except UGotMeError as exc:
+        log.error("%s", exc)
+        return 2
+    log.info("%d clips: %d with faces, %d without, %d skipped", summary.clips, summary.with_faces,
+             summary.without_faces, summary.skipped)
+    return 0
+
+
+# --- eval --------------------------------------------------------------------------------------
+
+def _register_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval", help="weighted-F1 of a bundle on MELD, through the runtime engine",
+        description="Run an exported bundle through the torch-free runtime Engine over every MELD "
+                    "dialogue in order (each utterance with its previous turns as context; reset "
+                    "between dialogues) and print per-class F1 and weighted-F1 in the paper's layout.")
+    p.add_argument("--bundle", required=True, type=Path)
+    p.add_argument("--meld", required=True, type=Path)
+    p.add_argument("--split", choices=["dev", "test", "train"], default="test")
+    p.add_argument("--videos", type=Path, default=None,
+                   help="MELD clips dia{D}_utt{U}.mp4: their frames go through the engine's detector, "
+                        "speaker rule and face encoder as deployed (without: text only)")
+    p.add_argument("--predictions", type=Path, default=None, help="write per-utterance predictions CSV")
+    p.add_argument("--prompt", choices=["training", "deployment"], default="training",
+                   help="training: speaker names as the paper trains and evaluates; deployment: the "
+                        "runtime's default prompt (no speaker names)")
+    p.add_argument("--precision", choices=["fp32", "int8", "auto"], default="fp32",
+                   help="which graph files of the bundle to run (int8 where the bundle kept them)")
+    p.add_argument("--limit-dialogues", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
+    p.set_defaults(func=_run_eval)
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from ugotme.runtime.errors import UGotMeError
+
+    from .evaluate import EvalOptions, evaluate_bundle
+    from .metrics import format_table
+
+    try:
+        result = evaluate_bundle(EvalOptions(
+            bundle_dir=args.bundle, meld_dir=args.meld, split=args.split, videos_dir=args.videos,
+            predictions=args.predictions, prompt=args.prompt, precision=args.precision,
+            limit_dialogues=args.limit_dialogues, threads=args.threads, json_path=args.json))
+    except UGotMeError as exc:
+        log.error("%s", exc)
+        return 2
+    sys.stdout.write(format_table(result.report, f"MELD {args.split} ({args.precision}, {args.prompt} "
+                                                 f"prompt, {result.faces_used} utterances with faces)")
+                     + "\n")
+    return 0

@@ -1,0 +1,128 @@
+"""The robot client: stream the camera, play the turns of a script (or stdin) against the server,
+hand each answer to the expression executor, and report what happened."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Optional, Union
+
+import numpy as np
+
+from ..runtime.errors import UGotMeError
+from ..server import protocol as P
+from .compat_robot import CompatReply, CompatRobot
+from .executor import ExpressionExecutor, HeadTurner, LoggingExecutor
+from .link import NativeLink
+from .script import ScriptTurn
+from .sources import FrameSource
+from .streamer import FrameStreamer, StreamOptions
+
+log = logging.getLogger(__name__)
+
+Link = Union[NativeLink, CompatRobot]
+
+
+@dataclass
+class TurnOutcome:
+    """One scripted turn and what came back. ``round_trip_ms``: send to reply, on the robot."""
+
+    turn: ScriptTurn
+    round_trip_ms: float
+    reply: Optional[P.Message] = None  # native: TurnReply or ResetDone
+    compat: Optional[CompatReply] = None
+    error: Optional[str] = None
+
+    @property
+    def expression(self) -> Optional[str]:
+        if isinstance(self.reply, P.TurnReply):
+            return self.reply.expression
+        if self.compat is not None and self.compat.ok and self.compat.animation:
+            return self.compat.animation
+        return None
+
+
+@dataclass
+class RobotReport:
+    outcomes: list[TurnOutcome] = field(default_factory=list)
+    frames_sent: int = 0
+    frames_dropped: int = 0
+    frames_late: int = 0
+    encode_ms_p50: float = 0.0
+    seconds: float = 0.0
+
+
+class RobotClient:
+    """Owns the camera thread; ``run`` plays turns on the calling thread."""
+
+    def __init__(self, link: Link, source: FrameSource, stream: Optional[StreamOptions] = None,
+                 executor: Optional[ExpressionExecutor] = None, head: Optional[HeadTurner] = None,
+                 timeout_s: float = 10.0) -> None:
+        self.link = link
+        self.executor = executor or LoggingExecutor()
+        self.head = head
+        self.timeout_s = timeout_s
+        self.streamer = FrameStreamer(source, self._send, stream)
+
+    def _send(self, jpeg: np.ndarray, stamp: float, width: int, height: int) -> bool:
+        return self.link.send_frame(jpeg, stamp, "jpeg", width, height)
+
+    def run(self, turns: Iterable[ScriptTurn], on_outcome: Optional[Callable[[TurnOutcome], None]] = None,
+            warmup_s: float = 0.0, tail_s: float = 0.0) -> RobotReport:
+        """Stream frames and play ``turns`` at their times (seconds after streaming starts)."""
+        report = RobotReport()
+        start = time.time()
+        self.streamer.start()
+        try:
+            for turn in turns:
+                _sleep_until(start + warmup_s + turn.at)
+                outcome = self.play(turn)
+                report.outcomes.append(outcome)
+                if on_outcome is not None:
+                    on_outcome(outcome)
+            _sleep_until(time.time() + tail_s)
+        finally:
+            self.streamer.stop()
+        stats = self.streamer.stats
+        report.frames_sent, report.frames_dropped = stats.frames_sent, stats.frames_dropped
+        report.frames_late = stats.frames_late
+        report.encode_ms_p50 = float(np.median(list(stats.encode_ms))) if stats.encode_ms else 0.0
+        report.seconds = time.time() - start
+        return report
+
+    def play(self, turn: ScriptTurn) -> TurnOutcome:
+        """Send one turn now (its end is now) and execute the answer."""
+        if self.head is not None and turn.direction_deg is not None:
+            self.head.on_sound_direction(turn.direction_deg)
+        end = time.time()
+        t0 = time.perf_counter()
+        outcome = TurnOutcome(turn, 0.0)
+        try:
+            if isinstance(self.link, NativeLink):
+                if turn.reset:
+                    outcome.reply = self.link.reset(self.timeout_s)
+                else:
+                    outcome.reply = self.link.turn(turn.text, end, start=end - turn.duration,
+                                                   speaker=turn.speaker, from_robot=turn.robot,
+                                                   timeout_s=self.timeout_s)
+            elif turn.reset:
+                outcome.compat = self.link.reset(self.timeout_s)
+            else:
+                outcome.compat = self.link.send_turn(turn.text, end, turn.duration, turn.robot,
+                                                     self.timeout_s)
+        except UGotMeError as exc:  # ProtocolError, RequestError, timeouts
+            outcome.error = str(exc)
+            log.warning("turn at %.1f s failed: %s", turn.at, exc)
+        outcome.round_trip_ms = (time.perf_counter() - t0) * 1000.0
+        expression = outcome.expression
+        if expression:
+            emotion = outcome.reply.emotion if isinstance(outcome.reply, P.TurnReply) else None
+            self.executor.execute(expression, emotion)
+        return outcome
+
+
+def _sleep_until(t: float) -> None:
+    delay = t - time.time()
+    if delay > 0:
+        time.sleep(delay)

@@ -1,0 +1,100 @@
+"""Dialogue turns for the robot client: a script file (JSON lines with times) or stdin.
+
+Script lines (blank lines and lines starting with ``#`` are skipped)::
+
+  {"at": 3.0, "text": "I got the job!", "duration": 1.8, "speaker": "Ann"}
+  {"at": 5.5, "text": "Congratulations!", "robot": true}
+  {"at": 9.0, "reset": true}
+  {"at": 10.0, "text": "Hello?", "direction_deg": -20}
+
+``at``: seconds after streaming starts at which the turn ends (when ASR would deliver it);
+``duration``: how long it was spoken (its frames are the last ``duration`` seconds before
+``at``; default 2 s); ``robot``: the robot's own sentence (context only); ``reset``: start a new
+dialogue; ``direction_deg``: the sound direction the robot's microphones reported (turns the head).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator, Optional, TextIO
+
+DEFAULT_DURATION_S = 2.0
+_KEYS = {"at", "text", "duration", "speaker", "robot", "reset", "direction_deg"}
+
+
+class ScriptError(ValueError):
+    """A malformed turn script line (names the line)."""
+
+
+@dataclass(frozen=True)
+class ScriptTurn:
+    at: float  # seconds after the start of streaming (turn end)
+    text: str = ""
+    duration: float = DEFAULT_DURATION_S
+    speaker: Optional[str] = None
+    robot: bool = False
+    reset: bool = False
+    direction_deg: Optional[float] = None
+
+
+def parse_line(line: str, where: str = "line") -> Optional[ScriptTurn]:
+    """One script line -> ScriptTurn (None for blank and comment lines)."""
+    line = line.strip()
+    if not line or line.startswith("#"):
+        return None
+    try:
+        obj = json.loads(line)
+    except json.JSONDecodeError as exc:
+        raise ScriptError(f"{where}: not JSON: {exc}") from exc
+    if not isinstance(obj, dict):
+        raise ScriptError(f"{where}: expected an object")
+    unknown = sorted(set(obj) - _KEYS)
+    if unknown:
+        raise ScriptError(f"{where}: unknown keys {unknown}")
+    try:
+        turn = ScriptTurn(at=float(obj["at"]), text=str(obj.get("text", "")),
+                          duration=float(obj.get("duration", DEFAULT_DURATION_S)),
+                          speaker=obj.get("speaker"), robot=bool(obj.get("robot", False)),
+                          reset=bool(obj.get("reset", False)),
+                          direction_deg=None if obj.get("direction_deg") is None
+                          else float(obj["direction_deg"]))
+    except KeyError as exc:
+        raise ScriptError(f"{where}: missing 'at'") from exc
+    except (TypeError, ValueError) as exc:
+        raise ScriptError(f"{where}: {exc}") from exc
+    if not (math.isfinite(turn.at) and turn.at >= 0 and math.isfinite(turn.duration) and turn.duration >= 0):
+        raise ScriptError(f"{where}: 'at' and 'duration' must be finite and >= 0")
+    if not turn.reset and not turn.text.strip():
+        raise ScriptError(f"{where}: a turn needs 'text' (or 'reset': true)")
+    return turn
+
+
+def load_script(path: Path) -> list[ScriptTurn]:
+    """All turns of a script file, sorted by time."""
+    turns = []
+    for no, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), 1):
+        turn = parse_line(line, f"{path}:{no}")
+        if turn is not None:
+            turns.append(turn)
+    return sorted(turns, key=lambda t: t.at)
+
+
+def stdin_turns(stream: TextIO, clock_start: float, now: Callable[[], float]) -> Iterator[ScriptTurn]:
+    """Turns typed on ``stream``: a line is a human utterance ending now; ``/robot TEXT`` the
+    robot's sentence; ``/reset`` a new dialogue; ``/quit`` (or end of input) stops."""
+    for line in stream:
+        line = line.strip()
+        if not line:
+            continue
+        at = max(0.0, now() - clock_start)
+        if line == "/quit":
+            return
+        if line == "/reset":
+            yield ScriptTurn(at=at, reset=True)
+        elif line.startswith("/robot "):
+            yield ScriptTurn(at=at, text=line[len("/robot "):], robot=True)
+        else:
+            yield ScriptTurn(at=at, text=line)

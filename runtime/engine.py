@@ -1,0 +1,499 @@
+"""The Engine: frames and dialogue turns in, one emotion and one robot expression per human turn out.
+
+Usage::
+
+    with Engine.from_bundle("bundle/") as engine:
+        engine.push_frame(jpeg_bytes, timestamp=t, seq=n)           # frame receiver thread
+        result = engine.on_turn("I got the job!", start=t0, end=t1) # turn thread
+        result.emotion, result.probabilities, result.expression, result.timings
+
+Times are seconds on the clock the robot stamps its frames and turns with.
+
+Threads. ``push_frame`` (one thread) only copies the bytes into the preallocated ring buffer and
+never waits for inference. A vision worker thread processes new frames as they arrive (decode ->
+MTCNN -> running speaker track -> crop -> speculative face encoding, batched; see ``vision.py``).
+``on_turn`` / ``reset`` (another thread; turns are serialised) have priority: a turn raises a flag
+the worker checks between frames, waits for the frame in flight (``vision_wait_ms``), then does
+the rest itself with the worker paused: the window's frames the worker has not reached and any
+face encodings it could not reuse (``vision_tail_ms``), then tokenizer, text encoder, fusion and
+policy. With ``worker=False`` all vision work happens at the end of the turn (tests, ablation);
+the result is the same. Under load (more than ``stride_backlog`` frames waiting) the worker
+strides frames and counts them; strided frames are not used.
+
+A turn's frames are those with ``start <= timestamp <= end`` (``start = end - duration`` when
+start is None), whatever order they arrived in (frames are kept sorted by timestamp; late frames
+are counted in ``out_of_order_frames``). No face in them: the turn is answered from text alone
+(face mask all zero), ``used_faces=False`` and a note; never black images. Robot turns
+(``from_robot=True``) join the dialogue context and are answered at once without inference.
+
+Bad input never breaks the engine: a refused frame raises FrameDecodeError from ``push_frame``
+(oversized, unknown format, raw size mismatch; counted), a corrupt JPEG is found by the worker and
+counted (``decode_errors``), an invalid turn raises TurnError (counted) and changes nothing;
+buffered frames and the context are kept.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import numbers
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Union
+
+import numpy as np
+
+from .active_speaker import TrackOptions, choose_active
+from .bundle import Bundle, BundleOptions, open_bundle
+from .errors import TurnError, UGotMeError
+from .face_encoder import FaceEncoder
+from .face_preprocess import FacePreprocessor, NeutralNormaliser
+from .fusion import Fusion, pad_faces, softmax
+from .jpeg import decode_frame
+from .manifest import (LABELS, ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET, ROLE_RNET,
+                       ROLE_TEXT, Manifest)
+from .mtcnn import DetectorOptions, FaceDetector
+from .policy import ExpressionPolicy
+from .results import StageTimings, TurnResult
+from .ring_buffer import DEFAULT_CAPACITY, DEFAULT_MAX_FRAME_BYTES, FrameRing
+from .sessions import SessionOptions
+from .text import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch
+from .text_encoder import TextEncoder
+from .vision import FRAME_SELECTIONS, VisionCache
+
+log = logging.getLogger(__name__)
+
+Buffer = Union[bytes, bytearray, memoryview, np.ndarray]
+VISION_ROLES = (ROLE_PNET, ROLE_RNET, ROLE_ONET, ROLE_FACE)
+TURN_ROLES = (ROLE_TEXT, ROLE_FUSION)
+
+__all__ = ["Engine", "EngineOptions", "EngineStats", "NeutralFaceError"]
+
+
+class NeutralFaceError(UGotMeError, ValueError):
+    """A neutral face image to register holds no usable face."""
+
+
+@dataclass(frozen=True)
+class EngineOptions:
+    """How the Engine runs a bundle.
+
+    precision: "auto" (int8 where the bundle kept it) | "fp32" | "int8".
+    turn_threads / vision_threads: intra-op threads of the turn path's sessions (text encoder,
+      fusion) and of the vision sessions (MTCNN, face encoder). Defaults for 2 cores: the turn
+      path runs while the worker is paused, so it takes both cores; the worker runs alongside the
+      frame receiver and the server, so it takes one. Spinning is off (it doubled MTCNN time here
+      when sessions share cores).
+    detect_max_side: MTCNN runs on a copy shrunk to this longer side (crops come from the full
+      frame); None: full resolution. 640 keeps 40-px faces in 720p frames (mtcnn.py).
+    frame_selection: "first" (the first max_frames face frames, as in training) | "uniform".
+    max_frames / context_turns: None = the manifest's values.
+    vision_stride: "auto" (stride when more than stride_backlog frames wait) | "off".
+    worker: False runs all vision work at the end of each turn.
+    """
+
+    precision: str = "auto"
+    verify_hashes: bool = True
+    turn_threads: int = 2
+    vision_threads: int = 1
+    allow_spinning: bool = False
+    ring_capacity: int = DEFAULT_CAPACITY
+    max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES
+    detect_max_side: Optional[int] = 640
+    frame_selection: str = "first"
+    max_frames: Optional[int] = None
+    context_turns: Optional[int] = None
+    policy_table: Optional[Path] = None
+    seed: Optional[int] = None
+    vision_stride: str = "auto"
+    stride_backlog: int = 8
+    encode_batch: int = 4
+    worker: bool = True
+    track_iou: float = 0.3
+    track_max_lost: int = 12
+    prompt: str = "deployment"  # "deployment" (no speaker names) | "training" (speaker names, as the paper evaluates)
+
+    def __post_init__(self) -> None:
+        if self.frame_selection not in FRAME_SELECTIONS:
+            raise ValueError(f"frame_selection {self.frame_selection!r} not in {FRAME_SELECTIONS}")
+        if self.vision_stride not in ("auto", "off"):
+            raise ValueError(f"vision_stride {self.vision_stride!r} not in ('auto', 'off')")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ValueError(f"max_frames must be >= 1, got {self.max_frames}")
+        if self.stride_backlog < 1 or self.encode_batch < 1:
+            raise ValueError("stride_backlog and encode_batch must be >= 1")
+        if self.prompt not in ("deployment", "training"):
+            raise ValueError(f"prompt {self.prompt!r} not in ('deployment', 'training')")
+
+    def bundle_options(self) -> BundleOptions:
+        vision = SessionOptions(intra_op_threads=self.vision_threads, allow_spinning=self.allow_spinning)
+        turn = SessionOptions(intra_op_threads=self.turn_threads, allow_spinning=self.allow_spinning)
+        sessions = {r: vision for r in VISION_ROLES} | {r: turn for r in TURN_ROLES}
+        return BundleOptions(precision=self.precision, sessions=sessions, verify_hashes=self.verify_hashes)
+
+
+@dataclass
+class EngineStats:
+    """Counters since start-up (a snapshot)."""
+
+    frames_received: int = 0
+    frames_refused: int = 0  # push_frame raised FrameDecodeError (oversized, bad raw size, format)
+    frames_decoded: int = 0
+    decode_errors: int = 0  # corrupt or truncated JPEG found by the worker / tail
+    frames_dropped: int = 0  # overwritten in the ring before they were processed
+    frames_strided: int = 0  # skipped by the worker under load
+    out_of_order_frames: int = 0
+    faces_found: int = 0  # processed frames with a confident face
+    turns: int = 0  # answered turns, human and robot
+    robot_turns: int = 0
+    turn_errors: int = 0  # turns refused with TurnError
+    frames_tail: int = 0  # frames processed at the end of a turn rather than streamed
+    faces_encoded_tail: int = 0
+    faces_reused: int = 0  # speculative worker encodings reused by a turn
+    worker_running: bool = False
+    untrained_components: list[str] = field(default_factory=list)
+
+
+class Engine:
+    """One bundle's sessions, the frame ring, the vision worker and the dialogue context."""
+
+    def __init__(self, bundle: Bundle, options: Optional[EngineOptions] = None) -> None:
+        self.options = options = options or EngineOptions()
+        self._bundle = bundle
+        m = bundle.manifest
+        self._tokenizer = Tokenizer.from_bundle(bundle.path, m.text)
+        self._text = TextEncoder(bundle.sessions[ROLE_TEXT], m.graphs[ROLE_TEXT])
+        self._fusion = Fusion(bundle.sessions[ROLE_FUSION], m.graphs[ROLE_FUSION], m.fusion)
+        self._pre = FacePreprocessor(m.face)
+        encoder = FaceEncoder(bundle.sessions[ROLE_FACE], m.graphs[ROLE_FACE], max_batch=options.encode_batch)
+        detector = FaceDetector.from_bundle(bundle, DetectorOptions(detect_max_side=options.detect_max_side))
+        self._track_options = TrackOptions.from_config(m.face, iou_threshold=options.track_iou,
+                                                       max_lost_frames=options.track_max_lost)
+        self._ring = FrameRing(options.ring_capacity, options.max_frame_bytes)
+        self._vision = VisionCache(self._ring, detector, self._pre, encoder, self._track_options,
+                                   NeutralNormaliser(m.face))
+        self._detector = detector
+        self._max_frames = min(options.max_frames or m.face.max_frames, m.fusion.max_frames)
+        self._context = DialogueContext(options.context_turns if options.context_turns is not None
+                                        else m.text.context_turns)
+        self._policy = (ExpressionPolicy.from_file(options.policy_table, options.seed)
+                        if options.policy_table else ExpressionPolicy(seed=options.seed))
+        self._neutral: dict[str, np.ndarray] = {}
+        self._text_tokens = min(m.text.max_tokens, m.fusion.text_tokens)
+        self._stats = EngineStats(untrained_components=list(m.untrained_components))
+        self._stats_lock = threading.Lock()
+        self._vision_lock = threading.Lock()  # held by whoever uses the VisionCache / detector
+        self._turn_lock = threading.Lock()  # serialises turns, reset, register_neutral
+        self._no_turn = threading.Event()  # cleared while a turn (or registration) needs the cores
+        self._no_turn.set()
+        self._stop = threading.Event()
+        self._next = 0  # next ring index for the worker
+        self._turn_id = 0
+        self._closed = False
+        self._worker: Optional[threading.Thread] = None
+        if options.worker:
+            self._worker = threading.Thread(target=self._worker_loop, name="ugotme-vision", daemon=True)
+            self._worker.start()
+        log.info("engine ready: %s, max_frames=%d, text_tokens=%d (%s), worker=%s", self.bundle_version,
+                 self._max_frames, self._text_tokens, m.fusion.padding, options.worker)
+
+    @classmethod
+    def from_bundle(cls, path: Union[str, Path], options: Optional[EngineOptions] = None) -> "Engine":
+        """Open the bundle folder (hashes and graphs checked against its manifest) and start."""
+        options = options or EngineOptions()
+        return cls(open_bundle(Path(path), options.bundle_options()), options)
+
+    # --- properties ---------------------------------------------------------------------
+    @property
+    def bundle_version(self) -> str:
+        return self._bundle.version
+
+    @property
+    def manifest(self) -> Manifest:
+        return self._bundle.manifest
+
+    @property
+    def untrained_components(self) -> list[str]:
+        return list(self._bundle.manifest.untrained_components)
+
+    # --- frames -------------------------------------------------------------------------
+    def push_frame(self, data: Buffer, timestamp: float, seq: int, fmt: str = "jpeg",
+                   width: Optional[int] = None, height: Optional[int] = None) -> None:
+        """Store one frame (copied once into the ring; never waits for inference).
+
+        data: JPEG bytes or raw bgr8/rgb8 pixels (width*height*3 bytes), any bytes-like object;
+        timestamp: acquisition time (s). Raises FrameDecodeError (counted) when refused.
+        """
+        try:
+            self._ring.push(data, timestamp, seq, fmt, width, height)
+        finally:
+            with self._stats_lock:
+                self._stats.frames_received += 1
+
+    # --- the worker ---------------------------------------------------------------------
+    def _worker_loop(self) -> None:
+        """Process new frames one at a time, re-reading the backlog after each so the stride adapts.
+
+        Backlog <= stride_backlog (or vision_stride "off"): the oldest waiting frame is processed.
+        Larger: stride = backlog // stride_backlog + 1; the next stride - 1 frames are marked
+        strided (counted, never used) and the one after them is processed, so the worker keeps up
+        with the camera at a reduced frame rate instead of falling ever further behind.
+        """
+        opt = self.options
+        while not self._stop.is_set():
+            if not self._no_turn.is_set():
+                self._no_turn.wait(0.1)
+                continue
+            refs, lost = self._ring.refs_since(self._next)
+            with self._vision_lock:
+                if lost:
+                    self._vision.counters.frames_dropped += lost
+                if not self._no_turn.is_set():
+                    continue
+                todo = [r for r in refs if not self._vision.has(r)]  # the tail may have done some
+                if refs and not todo:
+                    self._next = refs[-1].index + 1
+                if not todo:
+                    if self._vision.pending:
+                        self._safe(self._vision.flush_speculative)
+                        continue
+                else:
+                    stride = 1
+                    if opt.vision_stride == "auto" and len(todo) > opt.stride_backlog:
+                        stride = len(todo) // opt.stride_backlog + 1
+                    for ref in todo[:stride - 1]:
+                        self._vision.mark_strided(ref)
+                    ref = todo[stride - 1]
+                    self._safe(self._vision.process, ref, True)
+                    self._next = ref.index + 1
+                    if self._vision.pending >= opt.encode_batch:
+                        self._safe(self._vision.flush_speculative, opt.encode_batch)
+                    continue
+            self._ring.wait_for_push(self._next, timeout=0.1)
+
+    @staticmethod
+    def _safe(fn, *args) -> None:
+        try:
+            fn(*args)
+        except Exception:  # noqa: BLE001 - one bad frame must not stop the worker
+            log.exception("vision worker: %s failed", getattr(fn, "__name__", fn))
+
+    def _pause_worker(self) -> float:
+        """Raise the turn flag and take the vision lock; returns ms waited for the worker."""
+        t0 = time.perf_counter()
+        self._no_turn.clear()
+        self._vision_lock.acquire()
+        return (time.perf_counter() - t0) * 1e3
+
+    def _resume_worker(self) -> None:
+        self._vision_lock.release()
+        self._no_turn.set()
+
+    # --- turns --------------------------------------------------------------------------
+    def on_turn(self, text: str, start: Optional[float], end: float, speaker: Optional[str] = None,
+                from_robot: bool = False, duration: Optional[float] = None,
+                person_id: Optional[str] = None) -> TurnResult:
+        """Answer one dialogue turn (see the module docstring). Raises TurnError when invalid."""
+        t0 = time.perf_counter()
+        try:
+            turn = Turn(text, speaker, bool(from_robot))
+            start, end = self._window(start, end, duration)
+        except TurnError:
+            with self._stats_lock:
+                self._stats.turn_errors += 1
+            raise
+        with self._turn_lock:
+            self._turn_id += 1
+            turn_id = self._turn_id
+            if turn.from_robot:
+                return self._robot_turn(turn, turn_id, t0)
+            return self._human_turn(turn, turn_id, start, end, person_id, t0)
+
+    @staticmethod
+    def _window(start: Optional[float], end: float, duration: Optional[float]) -> tuple[float, float]:
+        def number(v: object, what: str) -> float:
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
+                raise TurnError(f"turn {what} {v!r} is not a finite number of seconds")
+            return float(v)
+        end = number(end, "end")
+        if start is None:
+            if duration is None:
+                raise TurnError("a turn needs start or duration")
+            d = number(duration, "duration")
+            if d < 0:
+                raise TurnError(f"turn duration {d} is negative")
+            start = end - d
+        start = number(start, "start")
+        if start > end:
+            raise TurnError(f"turn start {start} is after its end {end}")
+        return start, end
+
+    def _result(self, turn_id: int, from_robot: bool) -> TurnResult:
+        return TurnResult(turn_id=turn_id, emotion=None, probabilities={}, expression=None,
+                          used_faces=False, face_frames=0, frames_in_window=0, frames_skipped=0,
+                          from_robot=from_robot, bundle_version=self.bundle_version,
+                          untrained_components=self.untrained_components)
+
+    def _robot_turn(self, turn: Turn, turn_id: int, t0: float) -> TurnResult:
+        self._context.add(turn)
+        with self._vision_lock:
+            self._vision.reset_stream()
+        with self._stats_lock:
+            self._stats.turns += 1
+            self._stats.robot_turns += 1
+        result = self._result(turn_id, True)
+        result.notes.append("robot turn: added to the dialogue context, no inference")
+        result.timings.total_ms = (time.perf_counter() - t0) * 1e3
+        return result
+
+    def _human_turn(self, turn: Turn, turn_id: int, start: float, end: float,
+                    person_id: Optional[str], t0: float) -> TurnResult:
+        timings = StageTimings()
+        notes: list[str] = []
+        neutral = self._neutral.get(person_id) if person_id is not None else None
+        if person_id is not None and neutral is None:
+            notes.append(f"person {person_id!r} has no registered neutral face: first face used")
+        timings.vision_wait_ms = self._pause_worker()
+        try:  # the worker stays paused for the whole turn: the turn path has the cores
+            t = time.perf_counter()
+            refs = self._ring.window(start, end)
+            tail_limit = (self.options.stride_backlog
+                          if self.options.worker and self.options.vision_stride == "auto" else None)
+            faces = self._vision.turn_faces(refs, self._max_frames, self.options.frame_selection,
+                                            neutral, person_id, tail_limit=tail_limit)
+            self._vision.reset_stream()
+            timings.vision_tail_ms = (time.perf_counter() - t) * 1e3
+            probs = self._text_and_fusion(turn, faces.embeddings, timings)
+        finally:
+            self._resume_worker()
+        notes.extend(faces.notes)
+        if not refs:
+            notes.append("no frames in the turn's time window: answered from text alone")
+        elif len(faces.embeddings) == 0:
+            notes.append("no speaker face in the turn's frames: answered from text alone")
+
+        t = time.perf_counter()
+        emotion = LABELS[int(np.argmax(probs))]
+        expression = self._policy.choose(emotion)
+        timings.policy_ms = (time.perf_counter() - t) * 1e3
+        self._context.add(turn)
+
+        with self._stats_lock:
+            s = self._stats
+            s.turns += 1
+            s.frames_tail += faces.tail_frames
+            s.faces_encoded_tail += faces.tail_encoded
+            s.faces_reused += faces.reused
+        result = self._result(turn_id, False)
+        result.emotion = emotion
+        result.probabilities = {lab: float(p) for lab, p in zip(LABELS, probs)}
+        result.expression = expression
+        result.used_faces = len(faces.embeddings) > 0
+        result.face_frames = len(faces.embeddings)
+        result.frames_in_window = faces.frames_in_window
+        result.frames_skipped = faces.frames_skipped
+        result.notes = notes
+        timings.total_ms = (time.perf_counter() - t0) * 1e3
+        result.timings = timings
+        log.debug("turn %d: %s (%d faces, %.1f ms)", turn_id, emotion, result.face_frames, timings.total_ms)
+        return result
+
+    def _text_and_fusion(self, turn: Turn, face_embeddings: np.ndarray, timings: StageTimings) -> np.ndarray:
+        """Tokenise with the context, encode, fuse; returns (7,) float64 probabilities."""
+        m = self.manifest
+        t = time.perf_counter()
+        template = m.text.training_prompt if self.options.prompt == "training" else m.text.deployment_prompt
+        ids = build_input_ids(self._tokenizer, self._context.turns, turn, template,
+                              m.text)[-self._text_tokens:]
+        pad_to = self._text_tokens if m.fusion.padding == "exact" else None
+        ids2, mask2 = pad_batch([ids], pad_to, m.text.pad_id)
+        timings.tokenize_ms = (time.perf_counter() - t) * 1e3
+
+        t = time.perf_counter()
+        states = self._text.encode(ids2, mask2)
+        timings.text_encoder_ms = (time.perf_counter() - t) * 1e3
+
+        t = time.perf_counter()
+        face_emb, face_mask = pad_faces(face_embeddings, m.fusion)
+        logits = self._fusion.logits(states, mask2, face_emb, face_mask)
+        probs = softmax(logits)[0]
+        timings.fusion_ms = (time.perf_counter() - t) * 1e3
+        return probs
+
+    # --- neutral faces, reset, stats, close ----------------------------------------------
+    def register_neutral(self, person_id: str, image: Buffer, fmt: str = "jpeg",
+                         width: Optional[int] = None, height: Optional[int] = None) -> None:
+        """Register ``person_id``'s neutral face from one image (the centred confident face).
+
+        Raises FrameDecodeError for undecodable data and NeutralFaceError when no face qualifies.
+        """
+        if not isinstance(person_id, str) or not person_id:
+            raise ValueError("person_id must be a non-empty string")
+        frame = decode_frame(image, fmt, width, height)
+        with self._turn_lock:
+            self._pause_worker()
+            try:
+                faces = self._detector.detect(frame.image, frame.channel_order)
+            finally:
+                self._resume_worker()
+            k = choose_active(faces, frame.width, min_confidence=self._track_options.min_confidence,
+                              min_size=self._track_options.min_size)
+            if k is None:
+                raise NeutralFaceError(f"no face above the thresholds in the neutral image for {person_id!r} "
+                                       f"({len(faces)} detected)")
+            self._neutral[person_id] = self._pre.preprocess(frame.image, faces[k].box, frame.channel_order)
+        log.info("registered neutral face for %r", person_id)
+
+    def reset(self) -> None:
+        """Start a new dialogue: forget the context (buffered frames are kept)."""
+        with self._turn_lock:
+            self._context.reset()
+            with self._vision_lock:
+                self._vision.reset_stream()
+        log.info("dialogue reset")
+
+    def stats(self) -> EngineStats:
+        """A snapshot of the counters."""
+        with self._stats_lock:  # counters are plain ints: no need to stop the worker
+            c = self._vision.counters
+            s = self._stats
+            return EngineStats(
+                frames_received=s.frames_received, frames_refused=self._ring.refused,
+                frames_decoded=c.frames_decoded, decode_errors=c.decode_errors,
+                frames_dropped=c.frames_dropped, frames_strided=c.frames_strided,
+                out_of_order_frames=self._ring.out_of_order, faces_found=c.faces_found, turns=s.turns,
+                robot_turns=s.robot_turns, turn_errors=s.turn_errors, frames_tail=s.frames_tail,
+                faces_encoded_tail=s.faces_encoded_tail, faces_reused=s.faces_reused,
+                worker_running=bool(self._worker and self._worker.is_alive()),
+                untrained_components=list(s.untrained_components))
+
+    def wait_idle(self, timeout: float = 10.0) -> bool:
+        """Block until the worker has processed every frame pushed so far (tests, offline runs)."""
+        deadline = time.monotonic() + timeout
+        while self._worker is not None and self._worker.is_alive():
+            if self._next >= self._ring.next_index and not self._vision.pending:
+                return True
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def close(self) -> None:
+        """Stop the worker thread and release the sessions (call it, or use ``with``: the worker
+        thread holds a reference to the engine, so it is not stopped by garbage collection)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._ring.wake()
+        if self._worker is not None:
+            self._worker.join(timeout=5.0)
+        self._bundle.sessions.clear()
+
+    def __enter__(self) -> "Engine":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

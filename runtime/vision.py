@@ -1,0 +1,295 @@
+"""Per-frame vision facts and the face sequence of one utterance.
+
+``VisionCache`` holds, per ring slot (so it spans exactly the ring's time), what processing a
+frame produced: decode status, all detected faces, a 160x160 uint8 crop of one face and, when
+computed, that face's embedding together with the key of the neutral face it was encoded against.
+Storage is preallocated (``np.zeros``: pages are committed only when used).
+
+Who computes what (see ``engine.py`` for the threads):
+
+* the streaming worker processes every new frame as it arrives: decode -> MTCNN -> a running
+  ``SpeakerTrack`` (reset at every turn end) picks the speculative speaker face -> crop; and it
+  encodes those crops speculatively against its anchor, the first face of its running track;
+* at a turn's end, :meth:`VisionCache.turn_faces` selects the window's frames by timestamp,
+  processes those the worker has not reached (the tail), then re-runs a fresh ``SpeakerTrack``
+  over the window's cached detections in timestamp order. That window track defines the face
+  sequence (one person) and the neutral face (its first face, or a registered neutral). It is a
+  pure function of the window's detections, so the worker and the no-worker path give the same
+  sequence. A cached crop or embedding is reused only when it belongs to the same face of the
+  frame and (for embeddings) was encoded against the same neutral; everything else is computed
+  in the tail. The worker's speculation therefore pays off fully when the utterance's first face
+  is the first face the worker saw after the previous turn ended, and decode + detection (the
+  expensive part) are always streamed.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Hashable, Optional
+
+import numpy as np
+
+from .active_speaker import SpeakerTrack, TrackOptions
+from .errors import FrameDecodeError, UGotMeError
+from .face_encoder import FaceEncoder
+from .face_preprocess import FacePreprocessor, NeutralNormaliser
+from .jpeg import decode_frame
+from .mtcnn import FaceDetector
+from .results import FaceBox
+from .ring_buffer import FrameRef, FrameRing
+
+log = logging.getLogger(__name__)
+
+EMPTY, OK, DECODE_ERROR, STRIDED, DROPPED = 0, 1, 2, 3, 4
+FRAME_SELECTIONS: tuple[str, ...] = ("first", "uniform")
+
+
+@dataclass
+class VisionCounters:
+    frames_decoded: int = 0
+    decode_errors: int = 0
+    frames_dropped: int = 0  # overwritten in the ring before or while being processed
+    frames_strided: int = 0
+    faces_found: int = 0  # processed frames with at least one speaker candidate
+
+
+@dataclass
+class TurnFaces:
+    """The face side of one turn: embeddings (N, D) float32 of the sequence's selected frames."""
+
+    embeddings: np.ndarray
+    frames_in_window: int
+    frames_with_face: int  # frames of the window whose face belongs to the sequence
+    frames_skipped: int  # strided + beyond max_frames + decode errors + dropped
+    tail_frames: int  # frames detected at the turn's end (not streamed)
+    tail_encoded: int  # faces encoded at the turn's end
+    reused: int  # embeddings taken from the worker's speculation
+    notes: list[str] = field(default_factory=list)
+
+
+def select_frames(n: int, max_frames: int, mode: str) -> list[int]:
+    """Which of n sequence positions to keep: the first max_frames, or max_frames spread uniformly
+    (always including the first, the neutral face)."""
+    if n <= max_frames:
+        return list(range(n))
+    if mode == "first":
+        return list(range(max_frames))
+    if mode == "uniform":
+        return sorted(set(np.linspace(0, n - 1, max_frames).round().astype(int).tolist()))
+    raise ValueError(f"frame selection {mode!r} not in {FRAME_SELECTIONS}")
+
+
+class VisionCache:
+    """Per-slot vision facts for one ring (not thread-safe: the Engine serialises access)."""
+
+    def __init__(self, ring: FrameRing, detector: FaceDetector, preprocessor: FacePreprocessor,
+                 encoder: FaceEncoder, track_options: TrackOptions, normaliser: NeutralNormaliser) -> None:
+        cap = ring.capacity
+        size = preprocessor.size
+        self.ring = ring
+        self.detector = detector
+        self.pre = preprocessor
+        self.encoder = encoder
+        self.track_options = track_options
+        self.normaliser = normaliser
+        self.counters = VisionCounters()
+        self._index = np.full(cap, -1, np.int64)
+        self._status = np.zeros(cap, np.int8)
+        self._width = np.zeros(cap, np.int64)
+        self._faces: list[Optional[list[FaceBox]]] = [None] * cap
+        self._crop_face = np.full(cap, -1, np.int64)  # face index whose crop is stored
+        self._crops = np.zeros((cap, size, size, 3), np.uint8)  # in the config's channel order
+        self._emb = np.zeros((cap, encoder.dim), np.float32)
+        self._emb_key: list[Optional[Hashable]] = [None] * cap
+        self._batch = np.zeros((encoder.max_batch, 3, size, size), np.float32)
+        self._one = np.zeros((1, 3, size, size), np.float32)
+        # the worker's speculation
+        self.stream_track = SpeakerTrack(track_options)
+        self._anchor: Optional[tuple[int, int]] = None
+        self._anchor_face = np.zeros((3, size, size), np.float32)
+        self._pending: list[int] = []  # slots with a speculative crop still to encode
+
+    # --- per frame ----------------------------------------------------------------------
+    def has(self, ref: FrameRef) -> bool:
+        return int(self._index[ref.slot]) == ref.index
+
+    def mark_strided(self, ref: FrameRef) -> None:
+        self._store_status(ref, STRIDED)
+        self.counters.frames_strided += 1
+
+    def _store_status(self, ref: FrameRef, status: int) -> None:
+        s = ref.slot
+        self._index[s], self._status[s] = ref.index, status
+        self._faces[s] = None
+        self._crop_face[s] = -1
+        self._emb_key[s] = None
+
+    def _decode(self, ref: FrameRef):
+        try:
+            return decode_frame(self.ring.data(ref), ref.fmt, ref.width, ref.height)
+        except FrameDecodeError as exc:
+            if self.ring.is_current(ref):
+                log.debug("frame seq %d: %s", ref.seq, exc)
+                self._store_status(ref, DECODE_ERROR)
+                self.counters.decode_errors += 1
+            else:
+                self.counters.frames_dropped += 1
+            return None
+
+    def _crop_into(self, slot: int, image: np.ndarray, order: str, face: FaceBox) -> bool:
+        try:
+            crop = self.pre.crop(image, face.box)
+        except (UGotMeError, ValueError) as exc:  # box outside the frame
+            log.debug("crop failed: %s", exc)
+            return False
+        self._crops[slot] = crop if order == self.pre.config.channel_order else crop[:, :, ::-1]
+        return True
+
+    def process(self, ref: FrameRef, speculative: bool) -> int:
+        """Decode + detect one frame into its slot; with ``speculative`` also advance the running
+        track and crop its face for the worker's encoding. Returns the slot's status."""
+        if not self.ring.is_current(ref):
+            self.counters.frames_dropped += 1
+            return DROPPED
+        frame = self._decode(ref)
+        if frame is None:
+            return DECODE_ERROR
+        faces = self.detector.detect(frame.image, frame.channel_order)
+        s = ref.slot
+        pick = self.stream_track.update(faces, frame.width) if speculative else None
+        cropped = pick is not None and self._crop_into(s, frame.image, frame.channel_order, faces[pick])
+        if not self.ring.is_current(ref):  # overwritten while we read it: discard everything
+            self.counters.frames_dropped += 1
+            return DROPPED
+        self._index[s], self._status[s], self._width[s] = ref.index, OK, frame.width
+        self._faces[s] = faces
+        self._crop_face[s] = pick if cropped else -1
+        self._emb_key[s] = None
+        self.counters.frames_decoded += 1
+        if any(f.score >= self.track_options.min_confidence for f in faces):
+            self.counters.faces_found += 1
+        if cropped:
+            if self._anchor is None:
+                self._anchor = (ref.index, int(pick))
+                self.pre.preprocess(self._crops[s], (0, 0, self.pre.size, self.pre.size),
+                                    self.pre.config.channel_order, out=self._anchor_face)
+            self._pending.append(s)
+        return OK
+
+    def _recrop(self, ref: FrameRef, k: int) -> bool:
+        frame = self._decode(ref)
+        if frame is None:
+            return False
+        ok = self._crop_into(ref.slot, frame.image, frame.channel_order, self._faces[ref.slot][k])
+        if not self.ring.is_current(ref):
+            return False
+        self._crop_face[ref.slot] = k if ok else -1
+        self._emb_key[ref.slot] = None
+        return ok
+
+    def _preprocess_slot(self, slot: int, out: np.ndarray) -> None:
+        s = self.pre.size
+        self.pre.preprocess(self._crops[slot], (0, 0, s, s), self.pre.config.channel_order, out=out)
+
+    def _key(self, neutral_key: Hashable, k: int) -> Hashable:
+        return ("none", k) if self.normaliser.mode == "none" else (neutral_key, k)
+
+    def _encode_slots(self, slots: list[int], keys: list[Hashable], neutral: np.ndarray) -> None:
+        """Encode the stored crops of ``slots`` against ``neutral`` (3, S, S) float32."""
+        self.normaliser.reset(neutral)
+        for i in range(0, len(slots), len(self._batch)):
+            chunk = slots[i:i + len(self._batch)]
+            batch = self._batch[:len(chunk)]
+            for j, slot in enumerate(chunk):
+                self._preprocess_slot(slot, batch[j])
+            emb = self.encoder.encode(self.normaliser.apply(batch, out=batch))
+            for j, slot in enumerate(chunk):
+                self._emb[slot] = emb[j]
+                self._emb_key[slot] = keys[i + j]
+
+    def flush_speculative(self, max_batch: Optional[int] = None) -> int:
+        """Encode pending speculative crops against the worker's anchor. Returns faces encoded."""
+        if not self._pending or self._anchor is None:
+            return 0
+        take = self._pending[:max_batch or len(self._pending)]
+        del self._pending[:len(take)]
+        slots = [s for s in take if self._crop_face[s] >= 0]
+        keys = [self._key(self._anchor, int(self._crop_face[s])) for s in slots]
+        self._encode_slots(slots, keys, self._anchor_face)
+        return len(slots)
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def reset_stream(self) -> None:
+        """A turn ended: the next utterance starts a new running track and anchor."""
+        self.stream_track.reset()
+        self._anchor = None
+        self._pending.clear()
+
+    # --- per turn -----------------------------------------------------------------------
+    def turn_faces(self, refs: list[FrameRef], max_frames: int, selection: str,
+                   neutral: Optional[np.ndarray], neutral_id: Optional[str],
+                   tail_limit: Optional[int] = None) -> TurnFaces:
+        """Face embeddings for the frames ``refs`` (one turn's window, sorted by timestamp).
+
+        neutral: a registered neutral face (3, S, S) float32 of the known person (neutral_id), or
+        None: the first face of the window's sequence.
+        tail_limit: at most this many not-yet-processed frames are processed now (spread
+        uniformly; the others are marked strided), bounding the turn's latency when the worker
+        has fallen behind. None: all of them.
+        """
+        notes: list[str] = []
+        todo = [ref for ref in refs if not self.has(ref)]
+        if tail_limit is not None and len(todo) > tail_limit:
+            keep = set(select_frames(len(todo), tail_limit, "uniform"))
+            for i, ref in enumerate(todo):
+                if i not in keep:
+                    self.mark_strided(ref)
+            notes.append(f"{len(todo) - len(keep)} frames the worker had not reached were skipped")
+            todo = [ref for i, ref in enumerate(todo) if i in keep]
+        for ref in todo:
+            self.process(ref, speculative=False)
+        tail = len(todo)
+        track = SpeakerTrack(self.track_options)
+        seq: list[tuple[FrameRef, int]] = []
+        bad = 0
+        for ref in refs:
+            s = ref.slot
+            if not self.has(ref) or self._status[s] != OK:
+                bad += 1
+                continue
+            k = track.update(self._faces[s], int(self._width[s]))
+            if k is not None:
+                seq.append((ref, int(k)))
+        if track.switches:
+            notes.append(f"speaker track re-acquired {track.switches} time(s) in the window")
+        keep = [seq[i] for i in select_frames(len(seq), max_frames, selection)]
+        # crops of the window track's faces (the worker may have cropped another face)
+        usable: list[tuple[FrameRef, int]] = []
+        for ref, k in keep:
+            if self._crop_face[ref.slot] == k or self._recrop(ref, k):
+                usable.append((ref, k))
+        lost = len(keep) - len(usable)
+        if not usable:
+            d = self.encoder.dim
+            return TurnFaces(np.zeros((0, d), np.float32), len(refs), 0, bad + len(seq) - len(keep) + lost,
+                             tail, 0, 0, notes)
+        if neutral is not None:
+            neutral_key: Hashable = ("person", neutral_id)
+            neutral_face = neutral
+        else:
+            first, k0 = usable[0]
+            neutral_key = (first.index, k0)
+            neutral_face = self._one[0]
+            self._preprocess_slot(first.slot, neutral_face)
+        keys = [self._key(neutral_key, k) for _, k in usable]
+        missing = [(ref.slot, key) for (ref, _), key in zip(usable, keys) if self._emb_key[ref.slot] != key]
+        if missing:
+            self._encode_slots([m[0] for m in missing], [m[1] for m in missing], neutral_face)
+        emb = np.stack([self._emb[ref.slot] for ref, _ in usable]).astype(np.float32, copy=False)
+        skipped = bad + (len(seq) - len(keep)) + lost
+        return TurnFaces(emb, len(refs), len(seq), skipped, tail, len(missing),
+                         len(usable) - len(missing), notes)

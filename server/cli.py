@@ -1,0 +1,139 @@
+"""Server subcommands: `ugotme serve`, `ugotme keys`, `ugotme demo`."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from ..runtime.errors import UGotMeError
+from . import protocol as P
+from .compat import CLOCKS
+from .server import (COMPAT_CHOICES, COMPAT_FRAME_PORT, COMPAT_TURN_PORT, DEFAULT_FRAME_PORT,
+                     DEFAULT_TURN_PORT, Server, ServerOptions, run_until_signal)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ServeOptions:
+    bundle: Path
+    server: ServerOptions = field(default_factory=ServerOptions)
+    precision: str = "auto"
+
+
+def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    _register_serve(sub)
+    _register_keys(sub)
+    _register_demo(sub)
+
+
+def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    p = sub.add_parser("serve", help="serve a bundle to a robot (native protocol or HumanoidVLE-compatible)",
+                       description="Serve emotion recognition beside the robot. Wire format: docs/PROTOCOL.md.")
+    p.add_argument("--bundle", type=Path, required=True, help="bundle folder (made by `ugotme export`)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (native mode). Anything but loopback needs --curve-dir or --insecure")
+    p.add_argument("--frame-port", type=int, default=DEFAULT_FRAME_PORT, help="PULL port for frames (0: any free)")
+    p.add_argument("--turn-port", type=int, default=DEFAULT_TURN_PORT, help="ROUTER port for requests (0: any free)")
+    p.add_argument("--compat", choices=COMPAT_CHOICES,
+                   help="speak the HumanoidVLE robot scripts' wire instead: connect to the robot's PUB and DEALER")
+    p.add_argument("--robot", metavar="HOST", help="the robot's address (compat mode)")
+    p.add_argument("--robot-frame-port", type=int, default=COMPAT_FRAME_PORT, help="robot's JPEG PUB port")
+    p.add_argument("--robot-turn-port", type=int, default=COMPAT_TURN_PORT, help="robot's DEALER port")
+    p.add_argument("--compat-clock", choices=CLOCKS, default="arrival",
+                   help="compat turn end: 'arrival' (request receipt on this clock, safe) or 'robot' "
+                        "(trust ts_end; only with synchronised clocks)")
+    p.add_argument("--curve-dir", type=Path, help="CURVE keys folder from `ugotme keys` (native mode)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a non-loopback bind WITHOUT authentication or encryption (logged)")
+    p.add_argument("--precision", choices=("auto", "fp32", "int8"), default="auto",
+                   help="auto: int8 where the bundle kept it (passed its accuracy gate), else fp32")
+    p.add_argument("--max-message-mb", type=float, default=P.MAX_MESSAGE_BYTES / 2**20,
+                   help="largest message accepted (a raw 1280x720 frame is 2.7 MB)")
+    p.add_argument("--frame-hwm", type=int, default=50,
+                   help="frames queued at the receiver before the robot's sends are refused (counted)")
+    p.set_defaults(func=_serve)
+
+
+def serve_options(args: argparse.Namespace) -> ServeOptions:
+    if args.compat and not args.robot:
+        raise ValueError("--compat humanoidvle needs --robot HOST")
+    return ServeOptions(bundle=args.bundle, precision=args.precision, server=ServerOptions(
+        host=args.host, frame_port=args.frame_port, turn_port=args.turn_port, compat=args.compat,
+        robot_host=args.robot or "127.0.0.1", robot_frame_port=args.robot_frame_port,
+        robot_turn_port=args.robot_turn_port, compat_clock=args.compat_clock, curve_dir=args.curve_dir,
+        insecure=args.insecure, frame_hwm=args.frame_hwm,
+        max_message_bytes=int(args.max_message_mb * 2**20)))
+
+
+def _serve(args: argparse.Namespace) -> int:
+    try:
+        opts = serve_options(args)
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
+    from ..runtime.engine import Engine, EngineOptions  # noqa: PLC0415 (onnxruntime only when serving)
+
+    try:
+        engine = Engine.from_bundle(opts.bundle, EngineOptions(precision=opts.precision))
+    except UGotMeError as exc:
+        log.error("cannot open bundle %s: %s", opts.bundle, exc)
+        return 2
+    try:
+        server = Server(engine, opts.server).start()
+    except (UGotMeError, OSError) as exc:
+        log.error("cannot start the server: %s", exc)
+        engine.close()
+        return 2
+    try:
+        return run_until_signal(server)
+    finally:
+        engine.close()
+
+
+def _register_keys(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    p = sub.add_parser("keys", help="generate CurveZMQ key pairs for the server and its robots",
+                       description="Writes DIR/server.key(_secret), DIR/clients/NAME.key (allowed public "
+                                   "keys) and DIR/client_secrets/NAME.key_secret (copy to each robot).")
+    p.add_argument("--out", type=Path, required=True, help="new folder for the keys")
+    p.add_argument("--client", action="append", default=None,
+                   help="client name (repeatable; default: robot)")
+    p.set_defaults(func=_keys)
+
+
+def _keys(args: argparse.Namespace) -> int:
+    from .security import SecurityError, generate_keys  # noqa: PLC0415
+
+    try:
+        written = generate_keys(args.out, args.client or ["robot"])
+    except SecurityError as exc:
+        log.error("%s", exc)
+        return 2
+    for path in written:
+        sys.stdout.write(f"{path}\n")
+    return 0
+
+
+def _register_demo(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    p = sub.add_parser("demo", help="the whole loop on this machine: server + robot client + a scripted dialogue",
+                       description="Builds the default bundle if missing (~/.cache/ugotme/default-bundle), "
+                                   "then streams a synthetic scene and a short dialogue on loopback.")
+    p.add_argument("--bundle", type=Path, help="serve this bundle instead of the cached default one")
+    p.add_argument("--compat", action="store_true",
+                   help="use the HumanoidVLE-compatible wire instead of the native protocol")
+    p.set_defaults(func=_demo)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from .demo import DemoOptions, run_demo  # noqa: PLC0415
+
+    try:
+        return run_demo(DemoOptions(bundle=args.bundle, compat=args.compat))
+    except (UGotMeError, RuntimeError) as exc:
+        log.error("demo failed: %s", exc)
+        return 1
+
+
+__all__ = ["register", "ServeOptions", "serve_options"]

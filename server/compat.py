@@ -1,0 +1,153 @@
+"""HumanoidVLE-compatible mode: the wire behaviour of the paper's robot-side scripts, so a robot
+that runs them talks to this server unchanged (docs/PROTOCOL.md, "Compat mode").
+
+The robot binds a PUB (JPEG frames, one single-part message each, no header, no timestamp) and a
+DEALER; we connect a SUB (conflate) and a ROUTER. A request arrives at the ROUTER as
+``[identity, task, utterance, ts_end, duration, from_ameca]`` (all UTF-8). ``task`` is read and
+ignored, as the reference server does. Replies are ``[identity, b"1", animation]`` or
+``[identity, b"2", b"None"]``; the robot's own sentences and the reset sentence are answered
+``[identity, b"1", b""]`` (the reference computed a "keep silent" code b"0" but always sent b"1").
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Optional, Sequence
+
+from ..runtime.errors import FrameDecodeError, TurnError
+from ..runtime.jpeg import FORMAT_JPEG
+from . import protocol as P
+from .engine_api import EngineLike
+from .stats import ServerStats
+from .worker import TurnWorker
+
+log = logging.getLogger(__name__)
+
+RESET_UTTERANCE = "ameca starts new dialogue"
+CODE_SUCCESS = b"1"
+CODE_FAIL = b"2"
+FAIL_REPLY = [CODE_FAIL, b"None"]
+SILENT_REPLY = [CODE_SUCCESS, b""]
+REQUEST_PARTS = 5  # after the ROUTER identity
+COMPAT_STREAM = "humanoidvle"  # frame_id under which compat frames are counted
+CLOCKS = ("arrival", "robot")
+
+
+@dataclass(frozen=True)
+class CompatRequest:
+    task: str
+    utterance: str
+    ts_end: float
+    duration: float
+    from_robot: bool
+    arrival: float  # time.time() when the request reached the server
+
+
+def parse_request(body: Sequence[bytes], arrival: float) -> CompatRequest:
+    """``[task, utterance, ts_end, duration, from_ameca]`` -> CompatRequest; MessageError otherwise."""
+    if len(body) != REQUEST_PARTS:
+        raise P.MessageError(P.ERR_BAD_PARTS, f"expected {REQUEST_PARTS} parts after the identity, "
+                             f"got {len(body)}")
+    try:
+        task, utterance, ts_end, duration, from_ameca = (bytes(b).decode("utf-8") for b in body)
+    except UnicodeDecodeError as exc:
+        raise P.MessageError(P.ERR_BAD_ENCODING, f"part is not UTF-8: {exc}") from exc
+    if len(utterance) > P.MAX_TEXT_CHARS:
+        raise P.MessageError(P.ERR_OVERSIZED, f"utterance of {len(utterance)} chars")
+    try:
+        end, dur, robot = float(ts_end), float(duration), int(from_ameca)
+    except ValueError as exc:
+        raise P.MessageError(P.ERR_BAD_FIELD, f"ts_end/duration/from_ameca: {exc}") from exc
+    if not (math.isfinite(end) and math.isfinite(dur)) or dur < 0:
+        raise P.MessageError(P.ERR_BAD_FIELD, f"ts_end {ts_end!r} / duration {duration!r}")
+    return CompatRequest(task, utterance, end, dur, robot > 0, arrival)
+
+
+class CompatHandler:
+    """Frames and requests of the compat mode.
+
+    clock: "arrival" (default) takes the turn's end as the time its request reached the server,
+    the clock frames are stamped with here (the reference ignored ts_end and took the newest
+    frames); "robot" trusts ts_end, for robots whose clock is synchronised with the server's.
+    """
+
+    def __init__(self, engine: EngineLike, stats: ServerStats, worker: TurnWorker,
+                 clock: str = "arrival", max_message_bytes: int = P.MAX_MESSAGE_BYTES) -> None:
+        if clock not in CLOCKS:
+            raise ValueError(f"compat clock {clock!r} not in {CLOCKS}")
+        self._engine = engine
+        self._stats = stats
+        self._worker = worker
+        self._clock = clock
+        self._max = max_message_bytes
+        self._seq = 0
+        # Robot sentence pieces not yet in the context (worker thread only): the reference joins
+        # them into one robot turn when the human answers.
+        self._pending: list[tuple[str, float]] = []
+
+    # --- frames (receiver thread) ---------------------------------------------------------
+    def on_frame(self, parts: Sequence[Any]) -> None:
+        stamp = time.time()  # the robot sends no timestamp: receive time on the server's clock
+        if len(parts) != 1:
+            self._stats.error(P.ERR_BAD_PARTS, frame=True)
+            return
+        data = getattr(parts[0], "buffer", parts[0])
+        if memoryview(data).nbytes > self._max:
+            self._stats.error(P.ERR_OVERSIZED, frame=True)
+            return
+        try:
+            self._engine.push_frame(data, stamp, self._seq, FORMAT_JPEG)
+        except FrameDecodeError:
+            self._stats.error(P.ERR_BAD_FRAME, frame=True)
+            return
+        self._seq += 1
+        self._stats.frame(COMPAT_STREAM, None)  # no sequence numbers on this wire: drops unknown
+
+    # --- requests (socket thread) ---------------------------------------------------------
+    def on_request(self, parts: Sequence[bytes]) -> Optional[list[bytes]]:
+        received, arrival = time.monotonic(), time.time()
+        identity, body = list(parts[:1]), list(parts[1:])
+        try:
+            req = parse_request(body, arrival)
+        except P.MessageError as exc:
+            self._stats.error(exc.code)
+            log.info("malformed compat request (%s): %s", exc.code, exc.detail)
+            return identity + FAIL_REPLY
+        self._worker.submit(identity, lambda t0, r=req: self._run(r, t0), FAIL_REPLY, received)
+        return None
+
+    # --- jobs (turn worker thread) --------------------------------------------------------
+    def _run(self, req: CompatRequest, received: float) -> list[bytes]:
+        if req.utterance.strip() == RESET_UTTERANCE:
+            self._pending.clear()  # the reference kept them across the reset; a new dialogue should not
+            self._engine.reset()
+            log.info("compat: new dialogue")
+            return SILENT_REPLY
+        end = req.arrival if self._clock == "arrival" else req.ts_end
+        if req.from_robot:
+            self._pending.append((req.utterance, end))
+            return SILENT_REPLY
+        try:
+            if self._pending:
+                text = " ".join(t for t, _ in self._pending)
+                self._engine.on_turn(text, None, self._pending[-1][1], from_robot=True, duration=0.0)
+                self._pending.clear()
+            result = self._engine.on_turn(req.utterance, None, end, duration=req.duration)
+        except TurnError as exc:
+            log.info("compat turn refused: %s", exc)
+            self._stats.error(P.ERR_BAD_TURN)
+            self._stats.turn_done(None, ok=False)
+            return FAIL_REPLY
+        except Exception:  # noqa: BLE001 - keep serving; the robot gets the failure code
+            log.exception("engine failed on a compat turn")
+            self._stats.error(P.ERR_INTERNAL)
+            self._stats.turn_done(None, ok=False)
+            return FAIL_REPLY
+        self._stats.turn_done((time.monotonic() - received) * 1000.0)
+        log.info("compat turn: %s -> %s (%.0f ms)", result.emotion, result.expression,
+                 result.timings.total_ms)
+        animation = result.expression if result.expression is not None else "None"
+        return [CODE_SUCCESS, animation.encode("utf-8")]

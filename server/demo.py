@@ -1,0 +1,170 @@
+"""`ugotme demo`: the whole loop on one machine. Builds the default bundle if missing, starts a
+server and a robot client on loopback (free ports), streams a scene made from a real face photo
+at 25 FPS 1280x720 with a short scripted dialogue, and prints each answer and a latency summary."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable, Optional, TextIO
+
+import numpy as np
+
+from ..robot_client.compat_robot import CompatRobot, CompatRobotOptions
+from ..robot_client.executor import LoggingExecutor
+from ..robot_client.link import LinkOptions, NativeLink
+from ..robot_client.robot import RobotClient, RobotReport, TurnOutcome
+from ..robot_client.scene import SceneOptions
+from ..robot_client.script import ScriptTurn
+from ..robot_client.sources import SceneSource
+from ..robot_client.streamer import StreamOptions
+from ..runtime.manifest import MANIFEST_NAME
+from . import protocol as P
+from .engine_api import EngineLike, load_engine
+from .server import Server, ServerOptions
+
+log = logging.getLogger(__name__)
+
+# Our own lines (not MELD's): robot and human turns, a reset, and emotions of several kinds.
+DIALOGUE: tuple[ScriptTurn, ...] = (
+    ScriptTurn(at=1.0, text="Hi, I'm Ameca. How has your day been?", robot=True),
+    ScriptTurn(at=3.5, text="Honestly? I just got the job I interviewed for!", duration=2.0),
+    ScriptTurn(at=5.0, text="That is wonderful news, congratulations!", robot=True),
+    ScriptTurn(at=7.5, text="But it means moving away from all my friends.", duration=2.0),
+    ScriptTurn(at=9.5, text="Wait, what? They want me to start on Monday?", duration=1.5),
+    ScriptTurn(at=10.5, reset=True),
+    ScriptTurn(at=11.5, text="Let us start over. What brings you here today?", robot=True),
+    ScriptTurn(at=14.0, text="My flight got cancelled and nobody will help me!", duration=2.0),
+)
+
+
+def default_bundle_dir() -> Path:
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return cache / "ugotme" / "default-bundle"
+
+
+@dataclass
+class DemoOptions:
+    bundle: Optional[Path] = None  # None: the default bundle in the cache folder (built if missing)
+    compat: bool = False  # run the HumanoidVLE-compatible wire instead of the native protocol
+    fps: float = 25.0
+    quality: int = 90
+    width: int = 1280
+    height: int = 720
+    turn_timeout_s: float = 20.0
+    pace: float = 1.0  # scales the dialogue's times (tests run it faster)
+
+
+def ensure_bundle(path: Optional[Path], out: TextIO) -> Path:
+    """The bundle folder to serve; builds the default bundle there when it has no manifest."""
+    path = Path(path) if path is not None else default_bundle_dir()
+    if (path / MANIFEST_NAME).is_file():
+        return path
+    out.write(f"Building the default bundle in {path} (once; needs the export extra) ...\n")
+    out.flush()
+    try:
+        from ..export.bundle_writer import ExportOptions, build_bundle  # noqa: PLC0415 (torch)
+    except ImportError as exc:
+        raise RuntimeError(f"no bundle at {path} and the exporter is not installed ({exc}); "
+                           "install the export extra or pass --bundle DIR") from exc
+    build_bundle(ExportOptions(out=path, default=True))
+    return path
+
+
+def run_demo(opts: DemoOptions, out: TextIO = sys.stdout,
+             engine_factory: Optional[Callable[[Path], EngineLike]] = None) -> int:
+    """Run the demo; returns 0 when every turn was answered. ``engine_factory`` (tests) replaces
+    building the real Engine from the bundle (no bundle is built then unless one is given)."""
+    if engine_factory is None:
+        bundle = ensure_bundle(opts.bundle, out)
+        engine = load_engine(bundle)
+    else:
+        engine = engine_factory(opts.bundle or Path("."))
+    try:
+        return _run(engine, opts, out)
+    finally:
+        engine.close()
+
+
+def _run(engine: EngineLike, opts: DemoOptions, out: TextIO) -> int:
+    untrained = list(engine.untrained_components)
+    out.write(f"ugotme demo: bundle {engine.bundle_version}, "
+              f"{'HumanoidVLE-compatible' if opts.compat else 'native'} protocol on 127.0.0.1\n")
+    if untrained:
+        out.write(f"NOTE: untrained components: {', '.join(untrained)}. The emotions below show the "
+                  "loop working, not a trained model's judgement.\n")
+    out.write(f"Streaming a {opts.width}x{opts.height} scene at {opts.fps:g} FPS: one speaker centred, "
+              "two distractor faces at the sides.\n\n")
+    out.flush()
+    source = SceneSource(_scene_options(opts))
+    stream = StreamOptions(fps=opts.fps, quality=opts.quality)
+    executor = LoggingExecutor()
+    if opts.compat:
+        robot = CompatRobot(CompatRobotOptions(frame_port=0, turn_port=0, timeout_s=opts.turn_timeout_s))
+        server = Server(engine, ServerOptions(compat="humanoidvle", robot_frame_port=robot.frame_port,
+                                              robot_turn_port=robot.turn_port)).start()
+        link: object = robot
+    else:
+        server = Server(engine, ServerOptions(frame_port=0, turn_port=0)).start()
+        link = NativeLink(LinkOptions(frame_port=server.frame_port, turn_port=server.turn_port,
+                                      timeout_s=opts.turn_timeout_s))
+    try:
+        if isinstance(link, NativeLink):
+            link.describe(timeout_s=10.0)  # handshake: the server is up
+        client = RobotClient(link, source, stream, executor, timeout_s=opts.turn_timeout_s)  # type: ignore[arg-type]
+        turns = [replace(t, at=t.at * opts.pace, duration=t.duration * opts.pace) for t in DIALOGUE]
+        report = client.run(turns, on_outcome=lambda o: _print_turn(o, out), warmup_s=0.5, tail_s=0.3)
+        stats = link.stats(timeout_s=10.0).__dict__ if isinstance(link, NativeLink) else server.snapshot()
+    finally:
+        server.stop()
+        link.close()  # type: ignore[attr-defined]
+    _print_summary(report, stats, untrained, out)
+    failed = [o for o in report.outcomes if o.error]
+    return 1 if failed else 0
+
+
+def _scene_options(opts: DemoOptions) -> SceneOptions:
+    return SceneOptions(width=opts.width, height=opts.height)
+
+
+def _print_turn(o: TurnOutcome, out: TextIO) -> None:
+    t = o.turn
+    if o.error:
+        out.write(f"[{t.at:5.1f} s] FAILED: {o.error}\n")
+    elif t.reset:
+        out.write(f"[{t.at:5.1f} s] -- new dialogue (reset) --\n")
+    elif t.robot:
+        out.write(f"[{t.at:5.1f} s] robot: {t.text!r} (context only, {o.round_trip_ms:.0f} ms)\n")
+    elif isinstance(o.reply, P.TurnReply):
+        r = o.reply
+        p = r.probabilities.get(r.emotion or "", 0.0)
+        faces = f"{r.face_frames} face frames of {r.frames_in_window}" if r.used_faces else "no face: text only"
+        anim = (r.expression or "-").rsplit("/", 1)[-1]
+        out.write(f"[{t.at:5.1f} s] human: {t.text!r}\n          -> {r.emotion} (p={p:.2f}), play {anim}; "
+                  f"{faces}; server {r.timings.get('server_ms', 0.0):.0f} ms, round trip {o.round_trip_ms:.0f} ms\n")
+    else:
+        anim = o.compat.animation if o.compat else "?"
+        out.write(f"[{t.at:5.1f} s] human: {t.text!r}\n          -> play {anim}; "
+                  f"round trip {o.round_trip_ms:.0f} ms\n")
+    out.flush()
+
+
+def _print_summary(report: RobotReport, stats: dict, untrained: list[str], out: TextIO) -> None:
+    human = [o.round_trip_ms for o in report.outcomes if not o.turn.robot and not o.turn.reset and not o.error]
+    lat = stats.get("latency_ms", {})
+    rt = np.percentile(human, [50, 95]) if human else (0.0, 0.0)
+    out.write("\nSummary\n")
+    out.write(f"  human turns: {len(human)}; round trip p50 {rt[0]:.0f} ms, p95 {rt[1]:.0f} ms; "
+              f"server p50 {lat.get('p50', 0.0):.0f} ms, p95 {lat.get('p95', 0.0):.0f} ms\n")
+    engine = stats.get("engine", {})
+    out.write(f"  frames: sent {report.frames_sent}, dropped at the robot {report.frames_dropped}, "
+              f"received {stats.get('frames_received', 0)}, lost in transit {stats.get('frames_dropped', 0)}, "
+              f"decoded {stats.get('frames_decoded', 0)}, strided by the vision worker "
+              f"{engine.get('frames_strided', 0)}, decode errors {stats.get('decode_errors', 0)}\n")
+    out.write(f"  JPEG encode p50 {report.encode_ms_p50:.1f} ms; {report.seconds:.1f} s in all\n")
+    if untrained:
+        out.write(f"  untrained: {', '.join(untrained)} (train on MELD for meaningful emotions)\n")
+    out.flush()

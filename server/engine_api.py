@@ -1,0 +1,50 @@
+"""The part of ``ugotme.runtime.engine.Engine`` the server relies on, as a typing.Protocol, so the
+server (and its tests, with a fake engine) depend on the API, not on the implementation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Optional, Protocol, Union
+
+from ..runtime.results import TurnResult
+
+Buffer = Union[bytes, bytearray, memoryview]
+
+
+class EngineLike(Protocol):
+    """Thread use by the server: ``push_frame`` from the frame receiver thread only; ``on_turn``
+    and ``reset`` from the turn worker thread only; ``stats`` and the properties from any thread."""
+
+    def push_frame(self, data: Buffer, timestamp: float, seq: int, fmt: str = "jpeg",
+                   width: Optional[int] = None, height: Optional[int] = None) -> None:
+        """Store one frame. ``data`` may be a memoryview over the received message (the engine
+        copies what it keeps). Raises FrameDecodeError for a raw frame of the wrong size or an
+        unknown format."""
+
+    def on_turn(self, text: str, start: Optional[float], end: float, speaker: Optional[str] = None,
+                from_robot: bool = False, duration: Optional[float] = None,
+                person_id: Optional[str] = None) -> TurnResult:
+        """Answer one turn; raises TurnError for an invalid turn."""
+
+    def reset(self) -> None:
+        """Start a new dialogue."""
+
+    def stats(self) -> Any:
+        """A dataclass of counters (frames_received, frames_decoded, decode_errors, ...)."""
+
+    def close(self) -> None:
+        """Release sessions and worker threads."""
+
+    @property
+    def bundle_version(self) -> str: ...
+
+    @property
+    def untrained_components(self) -> list[str]: ...
+
+
+def load_engine(bundle: Path, options: Any = None) -> EngineLike:
+    """Build the runtime Engine from a bundle folder (imported here so the server module itself
+    does not load onnxruntime until a real engine is wanted)."""
+    from ..runtime.engine import Engine  # noqa: PLC0415 (lazy: tests run with a fake engine)
+
+    return Engine.from_bundle(bundle, options)

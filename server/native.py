@@ -1,0 +1,122 @@
+"""Message handling of the native protocol (docs/PROTOCOL.md): frames from the PULL socket, and
+describe / stats (answered at once) and turn / reset (queued, answered in order) from the ROUTER."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any, Callable, Optional, Sequence
+
+from ..runtime.errors import FrameDecodeError, TurnError
+from ..runtime.results import TurnResult
+from . import protocol as P
+from .engine_api import EngineLike
+from .stats import ServerStats
+from .worker import TurnWorker
+
+log = logging.getLogger(__name__)
+
+
+class NativeHandler:
+    """Turns wire messages into engine calls. ``info`` builds the Info reply's fields."""
+
+    def __init__(self, engine: EngineLike, stats: ServerStats, worker: TurnWorker,
+                 info: Callable[[int], P.Info], max_message_bytes: int = P.MAX_MESSAGE_BYTES) -> None:
+        self._engine = engine
+        self._stats = stats
+        self._worker = worker
+        self._info = info
+        self._max = max_message_bytes
+
+    # --- frames (receiver thread) ---------------------------------------------------------
+    def on_frame(self, parts: Sequence[Any]) -> None:
+        """One message from the frame socket: stored in the engine, or counted and dropped."""
+        try:
+            msg = P.decode(parts, self._max)
+            if not isinstance(msg, P.Frame):
+                raise P.MessageError(P.ERR_UNKNOWN_TYPE, f"{msg.TYPE!r} sent to the frame port")
+            self._engine.push_frame(msg.data, msg.stamp, msg.seq, msg.format, msg.width, msg.height)
+        except P.MessageError as exc:
+            self._stats.error(exc.code, frame=True)
+            log.debug("frame dropped: %s", exc)
+            return
+        except FrameDecodeError as exc:
+            self._stats.error(P.ERR_BAD_FRAME, frame=True)
+            log.debug("frame dropped: %s", exc)
+            return
+        self._stats.frame(msg.frame_id, msg.seq)
+
+    # --- requests (socket thread) ---------------------------------------------------------
+    def on_request(self, parts: Sequence[bytes]) -> Optional[list[bytes]]:
+        """One ROUTER message -> the full reply (envelope included) to send now, or None when the
+        request was queued for the turn worker (which sends the reply itself)."""
+        received = time.monotonic()
+        envelope, body = P.split_envelope(parts)
+        try:
+            msg = P.decode(body, self._max)
+        except P.MessageError as exc:
+            self._stats.error(exc.code)
+            log.info("malformed request (%s): %s", exc.code, exc.detail)
+            return envelope + P.Error(exc.code, exc.detail, exc.request_id).to_frames()
+        if isinstance(msg, P.Describe):
+            return envelope + self._info(msg.id).to_frames()
+        if isinstance(msg, P.StatsRequest):
+            snap = self._stats.snapshot(self._engine.stats())
+            return envelope + P.Stats(id=msg.id, **snap).to_frames()
+        if isinstance(msg, P.Turn):
+            fallback = P.Error(P.ERR_INTERNAL, "turn failed", msg.id).to_frames()
+            self._worker.submit(envelope, lambda t0, m=msg: self._run_turn(m, t0), fallback, received)
+            return None
+        if isinstance(msg, P.Reset):
+            fallback = P.Error(P.ERR_INTERNAL, "reset failed", msg.id).to_frames()
+            self._worker.submit(envelope, lambda t0, m=msg: self._run_reset(m), fallback, received)
+            return None
+        self._stats.error(P.ERR_UNKNOWN_TYPE)
+        return envelope + P.Error(P.ERR_UNKNOWN_TYPE, f"{msg.TYPE!r} is not a request",
+                                  getattr(msg, "id", None)).to_frames()
+
+    # --- jobs (turn worker thread) --------------------------------------------------------
+    def _run_turn(self, msg: P.Turn, received: float) -> list[bytes]:
+        started = time.monotonic()
+        duration = msg.duration
+        if msg.from_robot and msg.start is None and duration is None:
+            duration = 0.0  # the robot's own sentence needs no frames: an empty window
+        try:
+            result = self._engine.on_turn(msg.text, msg.start, msg.end, speaker=msg.speaker,
+                                          from_robot=msg.from_robot, duration=duration,
+                                          person_id=msg.person_id)
+        except TurnError as exc:
+            self._stats.error(P.ERR_BAD_TURN)
+            self._stats.turn_done(None, ok=False)
+            return P.Error(P.ERR_BAD_TURN, str(exc), msg.id).to_frames()
+        except Exception as exc:  # noqa: BLE001 - keep serving; the peer is told
+            log.exception("engine failed on turn %d", msg.id)
+            self._stats.error(P.ERR_INTERNAL)
+            self._stats.turn_done(None, ok=False)
+            return P.Error(P.ERR_INTERNAL, f"engine error: {type(exc).__name__}: {exc}", msg.id).to_frames()
+        done = time.monotonic()
+        server_ms = (done - received) * 1000.0
+        self._stats.turn_done(None if msg.from_robot else server_ms)
+        return reply_from_result(msg.id, result, queue_ms=(started - received) * 1000.0,
+                                 server_ms=server_ms).to_frames()
+
+    def _run_reset(self, msg: P.Reset) -> list[bytes]:
+        self._engine.reset()
+        return P.ResetDone(msg.id).to_frames()
+
+
+def reply_from_result(turn_id: int, result: TurnResult, queue_ms: float,
+                      server_ms: float) -> P.TurnReply:
+    """Engine TurnResult -> wire TurnReply (timings in ms, plus the server's queue/total times)."""
+    timings = {k: float(v) for k, v in dataclasses.asdict(result.timings).items()}
+    timings["queue_ms"] = queue_ms
+    timings["server_ms"] = server_ms
+    return P.TurnReply(
+        id=turn_id, engine_turn=int(result.turn_id),
+        probabilities={k: float(v) for k, v in result.probabilities.items()},
+        used_faces=bool(result.used_faces), face_frames=int(result.face_frames),
+        frames_in_window=int(result.frames_in_window), frames_skipped=int(result.frames_skipped),
+        from_robot=bool(result.from_robot), bundle_version=result.bundle_version,
+        untrained_components=list(result.untrained_components), timings=timings,
+        notes=list(result.notes), emotion=result.emotion, expression=result.expression)

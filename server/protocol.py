@@ -1,0 +1,409 @@
+"""The native wire protocol (docs/PROTOCOL.md): one dataclass per message type, each converting to
+and from ZeroMQ multipart frames. Used by the server and the robot client alike.
+
+Every message is ``[header, payload?]``: ``header`` is one UTF-8 JSON object (compact separators,
+keys in dataclass field order, ``None`` fields left out, no NaN/Infinity) with ``type`` and ``v``
+first; only ``frame`` messages carry a second, binary part (the image bytes). No pickle anywhere.
+
+Decoding is strict and never trusts the peer: every failure is a :class:`MessageError` (a
+``ProtocolError``) carrying one of the ``ERR_*`` codes, so the server can answer with an
+``error`` reply naming it and keep serving.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Optional, Sequence, Union
+
+from ..runtime.errors import ProtocolError
+from ..runtime.jpeg import FORMAT_JPEG, FRAME_FORMATS, MAX_SIDE, RAW_FORMATS
+
+PROTOCOL_VERSION = 1
+MAX_MESSAGE_BYTES = 8 * 1024 * 1024  # one message, all parts (a 1280x720 bgr8 frame is 2.7 MiB)
+MAX_HEADER_BYTES = 64 * 1024
+MAX_TEXT_CHARS = 4096  # one utterance
+# libzmq's own per-part limit (zmq.MAXMSGSIZE): larger parts make libzmq drop the connection
+# before we see them, so it sits above MAX_MESSAGE_BYTES, which we check and answer ourselves.
+ZMQ_MAXMSGSIZE = 4 * MAX_MESSAGE_BYTES
+
+ERR_BAD_PARTS = "bad_parts"  # wrong number of multipart parts
+ERR_OVERSIZED = "oversized"  # message or header over the limits
+ERR_BAD_ENCODING = "bad_encoding"  # header or text not UTF-8
+ERR_BAD_JSON = "bad_json"  # header not a JSON object
+ERR_BAD_VERSION = "unsupported_version"
+ERR_UNKNOWN_TYPE = "unknown_type"
+ERR_BAD_FIELD = "bad_field"  # a field missing, of the wrong type or out of range
+ERR_BAD_FRAME = "bad_frame"  # frame payload inconsistent with its header, or undecodable
+ERR_BAD_TURN = "bad_turn"  # the engine refused the turn (empty text, bad times)
+ERR_INTERNAL = "internal"  # unexpected server-side failure; the server keeps serving
+ERROR_CODES: tuple[str, ...] = (ERR_BAD_PARTS, ERR_OVERSIZED, ERR_BAD_ENCODING, ERR_BAD_JSON,
+                                ERR_BAD_VERSION, ERR_UNKNOWN_TYPE, ERR_BAD_FIELD, ERR_BAD_FRAME,
+                                ERR_BAD_TURN, ERR_INTERNAL)
+
+
+class MessageError(ProtocolError):
+    """A malformed wire message; ``code`` is one of ERROR_CODES, ``request_id`` the id if readable."""
+
+    def __init__(self, code: str, message: str, request_id: Optional[int] = None) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.detail = message
+        self.request_id = request_id
+
+
+# --- messages ---------------------------------------------------------------------------------
+
+@dataclass
+class Message:
+    """Base of every message. ``TYPE`` is the header's ``type``; ``PAYLOAD`` whether a part 2 exists."""
+
+    TYPE: ClassVar[str] = ""
+    PAYLOAD: ClassVar[bool] = False
+
+    def header(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"type": self.TYPE, "v": PROTOCOL_VERSION}
+        for f in dataclasses.fields(self):
+            if f.name == "data":
+                continue
+            value = getattr(self, f.name)
+            if value is not None:
+                out[f.name] = _plain(value)
+        return out
+
+    def to_frames(self) -> list[bytes]:
+        """The multipart frames of this message: [header JSON bytes] (+ [payload] for frames)."""
+        try:
+            head = json.dumps(self.header(), separators=(",", ":"), ensure_ascii=False,
+                              allow_nan=False).encode("utf-8")
+        except ValueError as exc:  # NaN or infinity in a float field
+            raise MessageError(ERR_BAD_FIELD, f"{self.TYPE}: {exc}") from exc
+        # The payload goes out as the caller's object (bytes, memoryview, ndarray): no copy.
+        return [head, self.data] if self.PAYLOAD else [head]  # type: ignore[attr-defined]
+
+    @classmethod
+    def from_frames(cls, parts: Sequence[Any], max_bytes: int = MAX_MESSAGE_BYTES) -> "Message":
+        """Decode ``parts`` (bytes, memoryviews or zmq.Frame) into an instance of ``cls``."""
+        msg = decode(parts, max_bytes)
+        if not isinstance(msg, cls):
+            raise MessageError(ERR_UNKNOWN_TYPE, f"expected {cls.TYPE!r}, got {msg.TYPE!r}",
+                               getattr(msg, "id", None))
+        return msg
+
+    def validate(self) -> None:
+        """Range checks beyond types (override); raise MessageError(ERR_BAD_FIELD, ...)."""
+
+
+@dataclass
+class Frame(Message):
+    """One camera frame (1:1 with ROS 2 sensor_msgs/CompressedImage, see PROTOCOL.md).
+
+    data: the encoded image, ``format`` "jpeg" (any size) or raw "bgr8"/"rgb8" (row-major,
+    exactly width * height * 3 bytes, uint8). ``stamp``: acquisition time, float seconds (the
+    robot's clock, Unix epoch); ``seq``: per-stream counter, gaps count as dropped frames.
+    """
+
+    TYPE: ClassVar[str] = "frame"
+    PAYLOAD: ClassVar[bool] = True
+    seq: int
+    stamp: float
+    frame_id: str = "camera"
+    format: str = FORMAT_JPEG
+    width: Optional[int] = None
+    height: Optional[int] = None
+    data: Any = b""  # bytes-like: bytes, memoryview, or a uint8 ndarray
+
+    def validate(self) -> None:
+        if self.seq < 0:
+            raise MessageError(ERR_BAD_FIELD, f"seq {self.seq} < 0")
+        if self.format not in FRAME_FORMATS:
+            raise MessageError(ERR_BAD_FRAME, f"format {self.format!r} not in {FRAME_FORMATS}")
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if value is not None and not 0 < value <= MAX_SIDE:
+                raise MessageError(ERR_BAD_FRAME, f"{name} {value} outside 1..{MAX_SIDE}")
+        size = _nbytes(self.data)
+        if size == 0:
+            raise MessageError(ERR_BAD_FRAME, "empty payload")
+        if self.format in RAW_FORMATS:
+            if self.width is None or self.height is None:
+                raise MessageError(ERR_BAD_FRAME, f"{self.format} frames need width and height")
+            if size != self.width * self.height * 3:
+                raise MessageError(ERR_BAD_FRAME, f"{self.format} {self.width}x{self.height} needs "
+                                   f"{self.width * self.height * 3} bytes, got {size}")
+
+
+@dataclass
+class Describe(Message):
+    """Handshake request: the server answers with Info."""
+
+    TYPE: ClassVar[str] = "describe"
+    id: int = 0
+
+
+@dataclass
+class Info(Message):
+    """What the server is and serves (reply to Describe)."""
+
+    TYPE: ClassVar[str] = "info"
+    id: int
+    protocol_version: int
+    server: str  # "ugotme <version>"
+    mode: str  # "native" | "compat-humanoidvle"
+    bundle_version: str
+    labels: list[str]
+    untrained_components: list[str]
+    frame_formats: list[str]
+    max_message_bytes: int
+    secure: bool  # CURVE on the server's sockets
+
+
+@dataclass
+class Turn(Message):
+    """A dialogue turn from ASR (human) or the robot's own sentence (``from_robot``).
+
+    ``end`` (float seconds, same clock as frame stamps) is required; the turn's frames are those
+    stamped in [start, end], or [end - duration, end] when only ``duration`` is given.
+    """
+
+    TYPE: ClassVar[str] = "turn"
+    id: int
+    text: str
+    end: float
+    start: Optional[float] = None
+    duration: Optional[float] = None
+    speaker: Optional[str] = None
+    from_robot: bool = False
+    person_id: Optional[str] = None
+
+    def validate(self) -> None:
+        if self.id < 0:
+            raise MessageError(ERR_BAD_FIELD, f"id {self.id} < 0")
+        if len(self.text) > MAX_TEXT_CHARS:
+            raise MessageError(ERR_OVERSIZED, f"text of {len(self.text)} chars > {MAX_TEXT_CHARS}",
+                               self.id)
+        if self.duration is not None and self.duration < 0:
+            raise MessageError(ERR_BAD_FIELD, f"duration {self.duration} < 0", self.id)
+
+
+@dataclass
+class TurnReply(Message):
+    """The answer to one Turn (``id`` echoes the turn id). ``emotion``/``expression`` are absent
+    for the robot's own turns. ``timings``: milliseconds per stage (engine stages plus
+    ``queue_ms`` and ``server_ms``, receipt to reply)."""
+
+    TYPE: ClassVar[str] = "turn_result"
+    id: int
+    engine_turn: int
+    probabilities: dict[str, float]
+    used_faces: bool
+    face_frames: int
+    frames_in_window: int
+    frames_skipped: int
+    from_robot: bool
+    bundle_version: str
+    untrained_components: list[str]
+    timings: dict[str, float]
+    notes: list[str] = field(default_factory=list)
+    emotion: Optional[str] = None
+    expression: Optional[str] = None
+
+
+@dataclass
+class Reset(Message):
+    """Start a new dialogue (clears the context); answered with ResetDone, in turn order."""
+
+    TYPE: ClassVar[str] = "reset"
+    id: int = 0
+
+
+@dataclass
+class ResetDone(Message):
+    TYPE: ClassVar[str] = "reset_done"
+    id: int = 0
+
+
+@dataclass
+class StatsRequest(Message):
+    """Health/statistics request; answered at once (it never waits behind turns)."""
+
+    TYPE: ClassVar[str] = "stats"
+    id: int = 0
+
+
+@dataclass
+class Stats(Message):
+    """Server counters. ``latency_ms``: p50/p95/p99/mean/max over the last turns (receipt to
+    reply, human turns), plus ``count``; ``errors``: malformed/failed messages per error code;
+    ``engine``: the engine's own counters."""
+
+    TYPE: ClassVar[str] = "stats_result"
+    id: int
+    uptime_s: float
+    frames_received: int
+    frames_dropped: int
+    frames_decoded: int
+    decode_errors: int
+    turns_served: int
+    turns_failed: int
+    turns_queued: int
+    errors: dict[str, int]
+    latency_ms: dict[str, float]
+    engine: dict[str, Any]
+
+
+@dataclass
+class Error(Message):
+    """Reply to a malformed or failed request; ``id`` is the request's id when it was readable."""
+
+    TYPE: ClassVar[str] = "error"
+    code: str
+    message: str
+    id: Optional[int] = None
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.TYPE: cls for cls in (Frame, Describe, Info, Turn, TurnReply, Reset, ResetDone,
+                              StatsRequest, Stats, Error)}
+REQUEST_TYPES: tuple[str, ...] = (Describe.TYPE, Turn.TYPE, Reset.TYPE, StatsRequest.TYPE)
+
+
+# --- decoding ---------------------------------------------------------------------------------
+
+def _nbytes(part: Any) -> int:
+    buf = getattr(part, "buffer", part)  # zmq.Frame -> memoryview
+    return memoryview(buf).nbytes
+
+
+def _view(part: Any) -> Union[bytes, memoryview]:
+    buf = getattr(part, "buffer", part)
+    return buf if isinstance(buf, bytes) else memoryview(buf)
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not allowed")
+
+
+def parse_header(part: Any) -> dict[str, Any]:
+    """Header bytes -> dict with valid ``type`` and ``v``; raises MessageError."""
+    size = _nbytes(part)
+    if size > MAX_HEADER_BYTES:
+        raise MessageError(ERR_OVERSIZED, f"header of {size} bytes > {MAX_HEADER_BYTES}")
+    try:
+        text = bytes(_view(part)).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MessageError(ERR_BAD_ENCODING, f"header is not UTF-8: {exc}") from exc
+    try:
+        head = json.loads(text, parse_constant=_reject_constant)
+    except ValueError as exc:
+        raise MessageError(ERR_BAD_JSON, f"header is not JSON: {exc}") from exc
+    if not isinstance(head, dict):
+        raise MessageError(ERR_BAD_JSON, f"header must be a JSON object, got {type(head).__name__}")
+    rid = head.get("id") if isinstance(head.get("id"), int) else None
+    version = head.get("v")
+    if type(version) is not int:
+        raise MessageError(ERR_BAD_VERSION, f"header field 'v' must be an integer, got {version!r}", rid)
+    if version != PROTOCOL_VERSION:
+        raise MessageError(ERR_BAD_VERSION, f"protocol version {version} (this side speaks "
+                           f"{PROTOCOL_VERSION})", rid)
+    kind = head.get("type")
+    if kind not in MESSAGE_TYPES:
+        raise MessageError(ERR_UNKNOWN_TYPE, f"unknown message type {kind!r}", rid)
+    return head
+
+
+def decode(parts: Sequence[Any], max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
+    """Multipart frames -> the Message they encode. Unknown header keys are ignored (a newer
+    minor revision may add fields); missing or mistyped known keys are ERR_BAD_FIELD."""
+    if len(parts) == 0:
+        raise MessageError(ERR_BAD_PARTS, "empty message")
+    total = sum(_nbytes(p) for p in parts)
+    if total > max_bytes:
+        raise MessageError(ERR_OVERSIZED, f"message of {total} bytes > {max_bytes}")
+    head = parse_header(parts[0])
+    cls = MESSAGE_TYPES[head["type"]]
+    rid = head.get("id") if isinstance(head.get("id"), int) else None
+    want = 2 if cls.PAYLOAD else 1
+    if len(parts) != want:
+        raise MessageError(ERR_BAD_PARTS, f"{cls.TYPE!r} has {want} part(s), got {len(parts)}", rid)
+    kwargs: dict[str, Any] = {}
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name == "data":
+            continue
+        if f.name not in head or head[f.name] is None:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise MessageError(ERR_BAD_FIELD, f"{cls.TYPE}: missing field {f.name!r}", rid)
+            continue
+        kwargs[f.name] = _coerce(hints[f.name], head[f.name], f"{cls.TYPE}.{f.name}", rid)
+    if cls.PAYLOAD:
+        kwargs["data"] = _view(parts[1])
+    msg = cls(**kwargs)
+    msg.validate()
+    return msg
+
+
+def _coerce(tp: Any, value: Any, where: str, rid: Optional[int]) -> Any:
+    """Check ``value`` (parsed JSON) against the annotation ``tp``; ints are accepted for floats."""
+    origin = typing.get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return _coerce(args[0], value, where, rid)
+        for arg in args:  # bytes | memoryview never reaches here (payload is not in the header)
+            try:
+                return _coerce(arg, value, where, rid)
+            except MessageError:
+                continue
+        raise MessageError(ERR_BAD_FIELD, f"{where}: {value!r} has the wrong type", rid)
+    if origin is list:
+        (arg,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a list", rid)
+        return [_coerce(arg, v, where, rid) for v in value]
+    if origin is dict:
+        _, vt = typing.get_args(tp)
+        if not isinstance(value, dict):
+            raise MessageError(ERR_BAD_FIELD, f"{where}: expected an object", rid)
+        return {k: _coerce(vt, v, f"{where}.{k}", rid) for k, v in value.items()}
+    if tp is Any:
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a finite number, got {value!r}", rid)
+        return float(value)
+    if tp in (int, str, bool):
+        if type(value) is not tp:
+            raise MessageError(ERR_BAD_FIELD, f"{where}: expected {tp.__name__}, got {value!r}", rid)
+        return value
+    raise MessageError(ERR_INTERNAL, f"{where}: unsupported annotation {tp}", rid)
+
+
+def _plain(value: Any) -> Any:
+    """Dataclasses/tuples inside headers -> JSON-ready values."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    if isinstance(value, tuple):
+        return list(value)
+    return value
+
+
+# --- ZMQ envelopes (ROUTER side) --------------------------------------------------------------
+
+def split_envelope(parts: Sequence[Any]) -> tuple[list[Any], list[Any]]:
+    """ROUTER input -> (envelope, body). A DEALER peer sends [identity, body...]; a REQ peer
+    [identity, b"", body...]: the empty delimiter stays in the envelope and is echoed back."""
+    if len(parts) >= 2 and _nbytes(parts[1]) == 0:
+        return list(parts[:2]), list(parts[2:])
+    return list(parts[:1]), list(parts[1:])
+
+
+__all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE_BYTES", "MAX_HEADER_BYTES", "MAX_TEXT_CHARS",
+           "ZMQ_MAXMSGSIZE", "ERROR_CODES", "MessageError", "Message", "Frame", "Describe", "Info",
+           "Turn", "TurnReply", "Reset", "ResetDone", "StatsRequest", "Stats", "Error",
+           "MESSAGE_TYPES", "REQUEST_TYPES", "decode", "parse_header", "split_envelope"] + [
+           n for n in dir() if n.startswith("ERR_")]

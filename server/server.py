@@ -1,0 +1,329 @@
+"""The server beside the robot: sockets, threads and lifecycle around one Engine.
+
+Threads (each socket is used by one thread only):
+  frames   PULL (native, bound) or SUB with conflate (compat, connected to the robot's PUB); only
+           decodes the header and calls ``engine.push_frame``: it never waits on inference.
+  router   ROUTER (native, bound; compat, connected to the robot's DEALER) plus an inproc PULL for
+           replies; answers describe/stats at once and queues turns and resets.
+  worker   runs queued turns and resets in arrival order (``worker.TurnWorker``).
+All loops poll with a timeout, so ``stop()`` returns promptly; sockets close with linger 0.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import signal
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import zmq
+
+from .. import __version__
+from ..runtime.jpeg import FRAME_FORMATS
+from ..runtime.manifest import LABELS
+from . import protocol as P
+from .compat import CLOCKS, CompatHandler
+from .engine_api import EngineLike
+from .native import NativeHandler
+from .security import SecurityError, ServerCurve, check_bind, is_loopback, secure_server_socket, \
+    start_authenticator
+from .stats import ServerStats
+from .worker import TurnWorker
+
+log = logging.getLogger(__name__)
+
+MODE_NATIVE = "native"
+MODE_COMPAT = "compat-humanoidvle"
+COMPAT_CHOICES: tuple[str, ...] = ("humanoidvle",)
+DEFAULT_FRAME_PORT = 5560
+DEFAULT_TURN_PORT = 5561
+COMPAT_FRAME_PORT = 5000
+COMPAT_TURN_PORT = 2021
+_DRAIN = 64  # messages handled per poll wake-up before polling again
+_ids = itertools.count()
+
+
+@dataclass
+class ServerOptions:
+    """Where to listen (native) or whom to connect to (compat), and the limits.
+
+    frame_hwm: ZeroMQ receive high-water mark of the native frame socket, in messages. The
+      receiver only copies bytes into the ring buffer, so it keeps up; if it ever does not, the
+      robot's PUSH stops sending and drops (counted there; here as sequence gaps).
+    port 0 picks a free port (see Server.frame_port / Server.turn_port).
+    """
+
+    host: str = "127.0.0.1"
+    frame_port: int = DEFAULT_FRAME_PORT
+    turn_port: int = DEFAULT_TURN_PORT
+    compat: Optional[str] = None  # None (native) | "humanoidvle"
+    robot_host: str = "127.0.0.1"
+    robot_frame_port: int = COMPAT_FRAME_PORT
+    robot_turn_port: int = COMPAT_TURN_PORT
+    compat_clock: str = "arrival"  # "arrival" | "robot": see CompatHandler
+    curve_dir: Optional[Path] = None
+    insecure: bool = False
+    frame_hwm: int = 50
+    max_message_bytes: int = P.MAX_MESSAGE_BYTES
+    poll_ms: int = 100
+
+
+class Server:
+    """Serve one engine. ``start()`` binds/connects and starts the threads; ``stop()`` ends them.
+
+    The caller owns the engine (and closes it after ``stop()``).
+    """
+
+    def __init__(self, engine: EngineLike, options: Optional[ServerOptions] = None) -> None:
+        self.engine = engine
+        self.options = options or ServerOptions()
+        if self.options.compat is not None and self.options.compat not in COMPAT_CHOICES:
+            raise ValueError(f"compat {self.options.compat!r} not in {COMPAT_CHOICES}")
+        if self.options.compat_clock not in CLOCKS:
+            raise ValueError(f"compat_clock {self.options.compat_clock!r} not in {CLOCKS}")
+        self.stats = ServerStats()
+        self.frame_port: Optional[int] = None
+        self.turn_port: Optional[int] = None
+        self._context: Optional[zmq.Context] = None
+        self._auth: Any = None
+        self._curve: Optional[ServerCurve] = None
+        self._stopping = threading.Event()
+        self._router_stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._worker: Optional[TurnWorker] = None
+        self._started = False
+
+    @property
+    def mode(self) -> str:
+        return MODE_COMPAT if self.options.compat else MODE_NATIVE
+
+    # --- lifecycle --------------------------------------------------------------------------
+    def start(self) -> "Server":
+        opts = self.options
+        if self.mode == MODE_NATIVE:
+            self._curve = ServerCurve.from_dir(opts.curve_dir) if opts.curve_dir else None
+            check_bind(opts.host, self._curve, opts.insecure)
+        else:
+            if opts.curve_dir:
+                raise SecurityError("CURVE is not available in compat mode: the reference robot "
+                                    "scripts speak plaintext ZeroMQ")
+            if not is_loopback(opts.robot_host):
+                log.warning("compat mode: the link to %s is plaintext, as the reference robot "
+                            "scripts are; keep it on a private network", opts.robot_host)
+        ctx = self._context = zmq.Context()
+        try:
+            if self._curve is not None:
+                self._auth = start_authenticator(ctx, self._curve)
+            frames, router = self._open_sockets(ctx)
+            reply_endpoint = f"inproc://ugotme-replies-{next(_ids)}"
+            replies = ctx.socket(zmq.PULL)
+            replies.linger = 0
+            replies.bind(reply_endpoint)
+        except (zmq.ZMQError, SecurityError):
+            self._teardown()
+            raise
+        self._worker = TurnWorker(ctx, reply_endpoint, self.stats, poll_s=opts.poll_ms / 1000.0)
+        if self.mode == MODE_NATIVE:
+            handler: Any = NativeHandler(self.engine, self.stats, self._worker, self.info,
+                                         opts.max_message_bytes)
+        else:
+            handler = CompatHandler(self.engine, self.stats, self._worker, opts.compat_clock,
+                                    opts.max_message_bytes)
+        self._threads = [
+            threading.Thread(target=self._frame_loop, args=(frames, handler.on_frame),
+                             name="ugotme-frames", daemon=True),
+            threading.Thread(target=self._router_loop, args=(router, replies, handler.on_request),
+                             name="ugotme-router", daemon=True)]
+        self._worker.start()
+        for t in self._threads:
+            t.start()
+        self._started = True
+        self._log_start()
+        return self
+
+    def _open_sockets(self, ctx: zmq.Context) -> tuple[zmq.Socket, zmq.Socket]:
+        opts = self.options
+        frames = ctx.socket(zmq.PULL if self.mode == MODE_NATIVE else zmq.SUB)
+        router = ctx.socket(zmq.ROUTER)
+        for sock in (frames, router):
+            sock.linger = 0
+            sock.setsockopt(zmq.MAXMSGSIZE, P.ZMQ_MAXMSGSIZE)
+        router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a reply to a vanished peer is an error, not silence
+        if self.mode == MODE_NATIVE:
+            frames.rcvhwm = opts.frame_hwm
+            if self._curve is not None:
+                secure_server_socket(frames, self._curve)
+                secure_server_socket(router, self._curve)
+            self.frame_port = _bind(frames, opts.host, opts.frame_port)
+            self.turn_port = _bind(router, opts.host, opts.turn_port)
+        else:
+            frames.setsockopt(zmq.CONFLATE, 1)  # keep only the newest frame if we ever lag
+            frames.setsockopt(zmq.SUBSCRIBE, b"")
+            frames.connect(f"tcp://{_host(opts.robot_host)}:{opts.robot_frame_port}")
+            router.connect(f"tcp://{_host(opts.robot_host)}:{opts.robot_turn_port}")
+            self.frame_port, self.turn_port = opts.robot_frame_port, opts.robot_turn_port
+        return frames, router
+
+    def _log_start(self) -> None:
+        opts = self.options
+        where = (f"frames tcp://{opts.host}:{self.frame_port}, turns tcp://{opts.host}:{self.turn_port}"
+                 if self.mode == MODE_NATIVE else
+                 f"robot {opts.robot_host}: frames :{opts.robot_frame_port}, turns :{opts.robot_turn_port}")
+        log.info("serving bundle %s (%s mode; %s; %s)", self.engine.bundle_version, self.mode, where,
+                 "CURVE" if self._curve else "no CURVE")
+        untrained = list(self.engine.untrained_components)
+        if untrained:
+            log.warning("UNTRAINED components in this bundle: %s. Emotions are NOT meaningful until "
+                        "a trained bundle is served; every reply lists them.", ", ".join(untrained))
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Stop receiving, answer the turns already queued (within ``timeout``), close everything."""
+        if not self._started:
+            return
+        self._started = False
+        self._stopping.set()
+        if self._worker is not None:
+            self._worker.stop(timeout)
+        self._router_stop.set()
+        for t in self._threads:
+            t.join(timeout)
+            if t.is_alive():
+                log.warning("thread %s did not stop within %.1f s", t.name, timeout)
+        self._teardown()
+        log.info("server stopped")
+
+    def _teardown(self) -> None:
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None
+        if self._context is not None:
+            self._context.destroy(linger=0)  # closes any socket left open, then terminates
+            self._context = None
+
+    def __enter__(self) -> "Server":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def alive(self) -> bool:
+        return self._started and all(t.is_alive() for t in self._threads)
+
+    # --- replies built here ------------------------------------------------------------------
+    def info(self, request_id: int = 0) -> P.Info:
+        return P.Info(id=request_id, protocol_version=P.PROTOCOL_VERSION, server=f"ugotme {__version__}",
+                      mode=self.mode, bundle_version=self.engine.bundle_version, labels=list(LABELS),
+                      untrained_components=list(self.engine.untrained_components),
+                      frame_formats=list(FRAME_FORMATS), max_message_bytes=self.options.max_message_bytes,
+                      secure=self._curve is not None)
+
+    def snapshot(self) -> dict[str, Any]:
+        """The Stats fields (without id), e.g. for an in-process caller in compat mode."""
+        return self.stats.snapshot(self.engine.stats())
+
+    # --- thread loops ------------------------------------------------------------------------
+    def _frame_loop(self, sock: zmq.Socket, on_frame: Callable[[Any], None]) -> None:
+        poller = zmq.Poller()
+        poller.register(sock, zmq.POLLIN)
+        try:
+            while not self._stopping.is_set():
+                if not poller.poll(self.options.poll_ms):
+                    continue
+                for _ in range(_DRAIN):
+                    try:
+                        parts = sock.recv_multipart(zmq.NOBLOCK, copy=False)
+                    except zmq.Again:
+                        break
+                    try:
+                        on_frame(parts)
+                    except Exception:  # noqa: BLE001 - one bad frame must not stop the receiver
+                        log.exception("frame handling failed")
+                        self.stats.error(P.ERR_INTERNAL, frame=True)
+        finally:
+            sock.close(linger=0)
+
+    def _router_loop(self, router: zmq.Socket, replies: zmq.Socket,
+                     on_request: Callable[[list[bytes]], Optional[list[bytes]]]) -> None:
+        poller = zmq.Poller()
+        poller.register(router, zmq.POLLIN)
+        poller.register(replies, zmq.POLLIN)
+        try:
+            while not self._router_stop.is_set():
+                events = dict(poller.poll(self.options.poll_ms))
+                if replies in events:
+                    self._forward(replies, router)
+                if router in events and not self._stopping.is_set():
+                    for _ in range(_DRAIN):
+                        try:
+                            parts = router.recv_multipart(zmq.NOBLOCK)
+                        except zmq.Again:
+                            break
+                        try:
+                            reply = on_request(parts)
+                        except Exception:  # noqa: BLE001 - keep serving the next request
+                            log.exception("request handling failed")
+                            self.stats.error(P.ERR_INTERNAL)
+                            reply = None
+                        if reply is not None:
+                            self._send(router, reply)
+            self._forward(replies, router)  # replies of the last turns answered before stop
+        finally:
+            router.close(linger=0)
+            replies.close(linger=0)
+
+    def _forward(self, replies: zmq.Socket, router: zmq.Socket) -> None:
+        while True:
+            try:
+                parts = replies.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            self._send(router, parts)
+
+    def _send(self, router: zmq.Socket, parts: list[bytes]) -> None:
+        try:
+            router.send_multipart(parts, zmq.NOBLOCK)
+        except zmq.Again:
+            self.stats.error("reply_dropped_peer_busy")
+            log.warning("reply dropped: the peer's queue is full")
+        except zmq.ZMQError as exc:  # EHOSTUNREACH: the peer went away before its reply
+            self.stats.error("reply_unroutable")
+            log.info("reply not delivered: %s", exc)
+
+
+def _host(host: str) -> str:
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
+
+
+def _bind(sock: zmq.Socket, host: str, port: int) -> int:
+    """Bind tcp://host:port (0: a free port) and return the port bound."""
+    if port == 0:
+        sock.bind(f"tcp://{_host(host)}:*")
+        endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        return int(endpoint.rsplit(":", 1)[1])
+    sock.bind(f"tcp://{_host(host)}:{port}")
+    return port
+
+
+def run_until_signal(server: Server, poll_s: float = 0.5,
+                     stop_event: Optional[threading.Event] = None) -> int:
+    """Block until SIGINT/SIGTERM (or ``stop_event``), then stop the server. Returns an exit code
+    (1 if a server thread died unexpectedly). Call from the main thread."""
+    stop = stop_event or threading.Event()
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    code = 0
+    try:
+        while not stop.wait(poll_s):
+            if not server.alive():
+                log.error("a server thread died; shutting down")
+                code = 1
+                break
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        server.stop()
+    return code

@@ -1,0 +1,62 @@
+"""`ugotme demo` end to end: with the fake engine (fast), with the torch-free stub bundle through the
+real Engine, and (slow) with the real default bundle when the ``default_bundle`` fixture exists."""
+
+from __future__ import annotations
+
+import io
+import re
+from pathlib import Path
+
+import pytest
+
+from fake_engine import FakeEngine
+from ugotme.server.demo import DIALOGUE, DemoOptions, default_bundle_dir, run_demo
+
+HUMAN_TURNS = sum(1 for t in DIALOGUE if not t.robot and not t.reset)
+
+
+def _check_output(text: str, untrained: bool) -> None:
+    assert text.count("human:") == HUMAN_TURNS
+    assert len(re.findall(r"-> \w+ \(p=\d\.\d\d\), play Chat_G2_\w+\.project", text)) == HUMAN_TURNS
+    assert "new dialogue (reset)" in text and "robot:" in text
+    assert re.search(r"round trip p50 \d+ ms, p95 \d+ ms", text)
+    assert re.search(r"frames: sent \d+, dropped at the robot \d+, received \d+", text)
+    assert ("untrained components" in text) == untrained
+    assert "FAILED" not in text
+
+
+@pytest.mark.timeout(120)
+def test_demo_with_the_fake_engine() -> None:
+    out = io.StringIO()
+    engine = FakeEngine(turn_delay_s=0.02)
+    assert run_demo(DemoOptions(width=640, height=360, pace=0.4), out, engine_factory=lambda _: engine) == 0
+    _check_output(out.getvalue(), untrained=True)
+    assert engine.closed and engine.stats().frames_decoded > 100
+    kinds = [c.kind for c in engine.calls]
+    assert kinds.count("reset") == 1 and kinds.count("turn") == len(DIALOGUE) - 1
+
+
+@pytest.mark.timeout(120)
+def test_demo_compat_wire_with_the_fake_engine() -> None:
+    out = io.StringIO()
+    assert run_demo(DemoOptions(compat=True, width=640, height=360, pace=0.4), out,
+                    engine_factory=lambda _: FakeEngine()) == 0
+    assert out.getvalue().count("-> play Chat Expressions.dir/") == HUMAN_TURNS
+
+
+def test_default_bundle_folder_is_in_the_cache(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert default_bundle_dir() == tmp_path / "ugotme" / "default-bundle"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_demo_with_the_real_default_bundle(request: pytest.FixtureRequest) -> None:
+    try:
+        bundle = request.getfixturevalue("default_bundle")
+    except pytest.FixtureLookupError:
+        pytest.skip("no default_bundle fixture in conftest.py yet")
+    out = io.StringIO()
+    assert run_demo(DemoOptions(bundle=Path(bundle)), out) == 0
+    text = out.getvalue()
+    _check_output(text, untrained="untrained components" in text)

@@ -1,0 +1,262 @@
+"""The Engine end to end on stub bundles: turns, robot turns, reset, bad input, threads, timestamp
+windows, worker vs no worker. Real faces come from real MTCNN graphs (exported with torch; those
+tests skip without it) combined with the stub encoders."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("onnx")  # the stub bundle is written with onnx (not torch)
+
+from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
+from ugotme.runtime.engine import Engine, EngineOptions, NeutralFaceError  # noqa: E402
+from ugotme.runtime.errors import FrameDecodeError, TurnError  # noqa: E402
+from ugotme.runtime.manifest import LABELS  # noqa: E402
+from ugotme.runtime.policy import DEFAULT_EXPRESSIONS  # noqa: E402
+from vision_scenes import MTCNN_ROLES, canvas, mtcnn_dir, speaker_scene  # noqa: E402,F401 (fixture)
+
+FPS = 25.0
+
+
+@pytest.fixture(scope="module")
+def stub_bundle(tmp_path_factory):
+    return make_stub_bundle(tmp_path_factory.mktemp("stub"))
+
+
+@pytest.fixture(scope="module")
+def face_bundle(tmp_path_factory, mtcnn_dir):  # noqa: F811
+    files = {role: mtcnn_dir / f"{role}.onnx" for role in MTCNN_ROLES}
+    return make_stub_bundle(tmp_path_factory.mktemp("faces"), mtcnn_files=files, max_frames=100)
+
+
+def jpeg(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert ok
+    return buf.tobytes()
+
+
+@pytest.fixture(scope="module")
+def face_jpeg() -> bytes:
+    img, _ = speaker_scene()
+    return jpeg(cv2.resize(img, (640, 360), interpolation=cv2.INTER_AREA))
+
+
+@pytest.fixture(scope="module")
+def face_jpegs() -> list[bytes]:
+    """Six frames of the speaker scene with the speaker moving a little (different pixels)."""
+    img, _ = speaker_scene()
+    small = cv2.resize(img, (640, 360), interpolation=cv2.INTER_AREA)
+    return [jpeg(np.roll(small, 2 * i, axis=1)) for i in range(6)]
+
+
+@pytest.fixture(scope="module")
+def blank_jpeg() -> bytes:
+    return jpeg(cv2.resize(canvas(), (640, 360)))
+
+
+def opts(**kw) -> EngineOptions:
+    return EngineOptions(seed=0, **kw)
+
+
+def check_answer(r, text_only: bool) -> None:
+    assert r.emotion in LABELS and r.expression in DEFAULT_EXPRESSIONS[r.emotion]
+    assert set(r.probabilities) == set(LABELS)
+    assert abs(sum(r.probabilities.values()) - 1.0) < 1e-9
+    assert r.used_faces is (not text_only)
+    assert r.timings.total_ms > 0 and r.timings.text_encoder_ms > 0 and r.timings.fusion_ms > 0
+    assert r.bundle_version.startswith("stub@") and "fusion" in r.untrained_components
+
+
+def test_turn_without_frames_is_answered_from_text(stub_bundle):
+    with Engine.from_bundle(stub_bundle, opts()) as eng:
+        r = eng.on_turn("I got the job!", 0.0, 1.5, speaker="Ross")
+        check_answer(r, text_only=True)
+        assert r.face_frames == 0 and r.frames_in_window == 0 and not r.from_robot
+        assert any("no frames" in n for n in r.notes)
+        r2 = eng.on_turn("Really?", None, 3.0, duration=1.0)
+        assert r2.turn_id == r.turn_id + 1
+        assert eng.stats().turns == 2
+
+
+def test_robot_turns_join_the_context_and_reset_forgets(stub_bundle):
+    with Engine.from_bundle(stub_bundle, opts()) as eng, Engine.from_bundle(stub_bundle, opts()) as fresh:
+        robot = eng.on_turn("I am so sorry to hear that.", 0.0, 1.0, from_robot=True)
+        assert robot.emotion is None and robot.expression is None and robot.probabilities == {}
+        assert robot.from_robot and robot.notes
+        after_robot = eng.on_turn("thanks", 1.0, 2.0)
+        alone = fresh.on_turn("thanks", 1.0, 2.0)
+        assert after_robot.probabilities != alone.probabilities  # the robot's words are in the context
+        eng.reset()
+        fresh.reset()
+        assert eng.on_turn("thanks", 3.0, 4.0).probabilities == fresh.on_turn("thanks", 3.0, 4.0).probabilities
+        assert eng.stats().robot_turns == 1
+
+
+def test_bad_turns_are_errors_and_change_nothing(stub_bundle):
+    with Engine.from_bundle(stub_bundle, opts()) as eng:
+        first = eng.on_turn("hello", 0.0, 1.0)
+        for kwargs in (dict(text="", start=0.0, end=1.0), dict(text="  ", start=0.0, end=1.0),
+                       dict(text="x", start=2.0, end=1.0), dict(text="x", start=None, end=1.0),
+                       dict(text="x", start=float("nan"), end=1.0), dict(text="x", start=None, end=1.0, duration=-1)):
+            with pytest.raises(TurnError):
+                eng.on_turn(**kwargs)
+        assert eng.stats().turn_errors == 6
+        eng.reset()
+        assert eng.on_turn("hello", 0.0, 1.0).probabilities == first.probabilities
+        huge = eng.on_turn("blah " * 100_000 + "the end", 0.0, 1.0)  # 500 kB of text: truncated left
+        check_answer(huge, text_only=True)
+
+
+def test_bad_frames_are_counted_and_nothing_buffered_is_lost(stub_bundle, blank_jpeg):
+    with Engine.from_bundle(stub_bundle, opts(max_frame_bytes=len(blank_jpeg) + 100)) as eng:
+        for i in range(3):
+            eng.push_frame(blank_jpeg, i / FPS, i)
+        with pytest.raises(FrameDecodeError, match="exceeds"):
+            eng.push_frame(b"\xff\xd8" + b"\x00" * (len(blank_jpeg) + 200) + b"\xff\xd9", 0.2, 10)
+        with pytest.raises(FrameDecodeError):
+            eng.push_frame(b"\x00" * 10, 0.2, 11, fmt="bgr8", width=4, height=4)
+        with pytest.raises(FrameDecodeError):
+            eng.push_frame(b"abc", 0.2, 12, fmt="png")
+        eng.push_frame(blank_jpeg[: len(blank_jpeg) // 2], 0.21, 13)  # truncated JPEG
+        eng.push_frame(b"\xff\xd8" + bytes(range(256)) * 4 + b"\xff\xd9", 0.22, 14)  # corrupt JPEG
+        eng.push_frame(np.zeros((8, 8, 3), np.uint8), 0.23, 15, fmt="bgr8", width=8, height=8)  # raw, fine
+        assert eng.wait_idle()
+        r = eng.on_turn("what was that?", 0.0, 1.0)
+        s = eng.stats()
+        assert s.frames_received == 9 and s.frames_refused == 3
+        assert s.decode_errors == 2 and s.frames_decoded == 4
+        assert r.frames_in_window == 6 and not r.used_faces
+        assert any("no speaker face" in n for n in r.notes)
+
+
+def test_faces_are_used_and_selected_by_timestamp(face_bundle, face_jpegs, blank_jpeg):
+    with Engine.from_bundle(face_bundle, opts()) as eng:
+        for i, data in enumerate(face_jpegs):  # faces during [0, 0.2]
+            eng.push_frame(data, i / FPS, i)
+        for i in range(4):  # an empty room during [1.0, 1.12]
+            eng.push_frame(blank_jpeg, 1.0 + i / FPS, 100 + i)
+        eng.push_frame(face_jpegs[0], 0.5, 200)  # a late frame with an older timestamp
+        r = eng.on_turn("look at me", 0.0, 0.5)
+        check_answer(r, text_only=False)
+        assert r.face_frames == 7 and r.frames_in_window == 7
+        empty = eng.on_turn("anyone?", 0.9, 1.2)
+        assert not empty.used_faces and empty.frames_in_window == 4
+        s = eng.stats()
+        assert s.out_of_order_frames == 1 and s.faces_found >= 7
+
+
+def test_max_frames_and_uniform_selection(face_bundle, face_jpegs):
+    for selection in ("first", "uniform"):
+        with Engine.from_bundle(face_bundle, opts(max_frames=3, frame_selection=selection, worker=False)) as eng:
+            for i, data in enumerate(face_jpegs):
+                eng.push_frame(data, i / FPS, i)
+            r = eng.on_turn("hi", 0.0, 1.0)
+            assert r.face_frames == 3 and r.frames_skipped == 3 and r.frames_in_window == 6
+
+
+def run_dialogue(bundle, face_jpegs, blank_jpeg, **kw):
+    """Two human turns and a robot turn over timed frames; returns the results and final stats."""
+    with Engine.from_bundle(bundle, opts(**kw)) as eng:
+        results = []
+        t = 0.0
+        for turn, (text, n_face, n_blank) in enumerate([("hello robot", 6, 2), ("how are you?", 4, 0)]):
+            start = t
+            for i in range(n_face):
+                eng.push_frame(face_jpegs[i % len(face_jpegs)], t, turn * 100 + i)
+                t += 1 / FPS
+            for i in range(n_blank):
+                eng.push_frame(blank_jpeg, t, turn * 100 + 50 + i)
+                t += 1 / FPS
+            eng.wait_idle()
+            results.append(eng.on_turn(text, start, t - 1 / FPS / 2))
+            results.append(eng.on_turn("I am fine.", t, t + 0.01, from_robot=True))
+            t += 0.02
+        return results, eng.stats()
+
+
+def test_worker_and_no_worker_give_the_same_result(face_bundle, face_jpegs, blank_jpeg):
+    with_worker, s1 = run_dialogue(face_bundle, face_jpegs, blank_jpeg, worker=True, vision_stride="off")
+    without, s2 = run_dialogue(face_bundle, face_jpegs, blank_jpeg, worker=False)
+    for a, b in zip(with_worker, without):
+        assert (a.emotion, a.face_frames, a.frames_in_window, a.used_faces) == \
+               (b.emotion, b.face_frames, b.frames_in_window, b.used_faces)
+        for lab in a.probabilities:
+            assert a.probabilities[lab] == pytest.approx(b.probabilities[lab], abs=1e-5)
+    assert with_worker[0].face_frames == 6 and with_worker[2].face_frames == 4
+    assert s1.faces_reused > 0 and s1.frames_tail == 0  # the worker did the streaming work
+    assert s2.faces_reused == 0 and s2.frames_tail == 12
+
+
+def test_registered_neutral_face(face_bundle, face_jpegs, blank_jpeg):
+    with Engine.from_bundle(face_bundle, opts(worker=False)) as eng:
+        img, _ = speaker_scene()
+        eng.register_neutral("amy", jpeg(img[150:500, 420:860]))
+        with pytest.raises(NeutralFaceError):
+            eng.register_neutral("nobody", blank_jpeg)
+        for i, data in enumerate(face_jpegs):
+            eng.push_frame(data, i / FPS, i)
+        plain = eng.on_turn("hi", 0.0, 1.0)
+        eng.reset()
+        known = eng.on_turn("hi", 0.0, 1.0, person_id="amy")
+        unknown = eng.on_turn("hi", 0.0, 1.0, person_id="bob")
+        assert known.used_faces and known.probabilities != plain.probabilities
+        assert any("bob" in n for n in unknown.notes)
+
+
+def test_frames_and_turns_from_two_threads(face_bundle, face_jpegs):
+    with Engine.from_bundle(face_bundle, opts()) as eng:
+        errors: list[BaseException] = []
+
+        def feed() -> None:
+            try:
+                for i in range(60):
+                    eng.push_frame(face_jpegs[i % len(face_jpegs)], i / FPS, i)
+            except BaseException as exc:  # noqa: BLE001 - reported below
+                errors.append(exc)
+
+        feeder = threading.Thread(target=feed)
+        feeder.start()
+        results = [eng.on_turn(f"turn {k}", k * 0.8, k * 0.8 + 0.75) for k in range(3)]
+        feeder.join()
+        assert not errors
+        eng.wait_idle()
+        final = eng.on_turn("last", 0.0, 2.4)
+        s = eng.stats()
+        assert s.frames_received == 60 and s.turns == 4 and s.worker_running
+        assert s.frames_decoded + s.frames_strided + s.frames_dropped >= 60
+        assert final.frames_in_window == 60 and final.used_faces
+        assert all(r.emotion in LABELS for r in results)
+
+
+def test_options_are_validated():
+    with pytest.raises(ValueError):
+        EngineOptions(frame_selection="random")
+    with pytest.raises(ValueError):
+        EngineOptions(vision_stride="sometimes")
+    assert dataclasses.replace(EngineOptions(), max_frames=5).max_frames == 5
+
+
+def test_exact_and_dynamic_padding(tmp_path, face_jpegs):
+    """The stub fusion is the masked variant, so both paddings must give the same answer; the
+    inputs' shapes follow FusionConfig.padding."""
+    from ugotme.runtime.fusion import pad_faces, softmax
+
+    answers = []
+    for padding in ("exact", "dynamic"):
+        bundle = make_stub_bundle(tmp_path / padding, padding=padding, max_frames=10)
+        with Engine.from_bundle(bundle, opts(worker=False)) as eng:
+            cfg = eng.manifest.fusion
+            faces, mask = pad_faces(np.ones((3, 512), np.float32), cfg)
+            assert faces.shape == ((1, 10, 512) if padding == "exact" else (1, 3, 512))
+            assert mask.sum() == 3 and faces[0, 3:].sum() == 0
+            none, none_mask = pad_faces(np.zeros((0, 512), np.float32), cfg)
+            assert none.shape[1] == (10 if padding == "exact" else 1) and none_mask.sum() == 0
+            answers.append(eng.on_turn("no frames at all", 0.0, 1.0).probabilities)
+    assert answers[0] == pytest.approx(answers[1], abs=1e-6)
+    p = softmax(np.array([[1000.0, 0.0, -1000.0]]))
+    assert np.isfinite(p).all() and p[0, 0] == pytest.approx(1.0)

@@ -1,0 +1,58 @@
+"""The torch-free boundary: importing the runtime, server and robot client and running an Engine
+turn on a stub bundle loads none of torch, onnx or transformers (checked in a fresh interpreter)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("onnx")  # only to write the stub bundle, in this (parent) process
+
+from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
+
+FORBIDDEN = ("torch", "onnx", "transformers")
+PACKAGES = ("ugotme.runtime", "ugotme.server", "ugotme.robot_client")
+
+CHILD = textwrap.dedent("""
+    import importlib, importlib.util, json, pkgutil, sys
+    bundle = sys.argv[1]
+    imported, failed = [], {}
+    for pkg in %(packages)r:
+        if importlib.util.find_spec(pkg) is None:
+            continue  # package not written yet
+        mod = importlib.import_module(pkg)
+        imported.append(pkg)
+        for info in pkgutil.walk_packages(mod.__path__, pkg + "."):
+            try:
+                importlib.import_module(info.name)
+                imported.append(info.name)
+            except Exception as exc:  # another module's own problem: reported, not our concern here
+                failed[info.name] = repr(exc)
+    from ugotme.runtime.engine import Engine, EngineOptions
+    with Engine.from_bundle(bundle, EngineOptions(seed=0)) as eng:
+        eng.push_frame(bytes([0] * 48), 0.0, 0, fmt="bgr8", width=4, height=4)
+        eng.wait_idle()
+        r = eng.on_turn("hello there", 0.0, 1.0)
+    forbidden = sorted(m for m in sys.modules if m.split(".")[0] in %(forbidden)r)
+    print(json.dumps({"imported": imported, "failed": failed, "forbidden": forbidden,
+                      "emotion": r.emotion}))
+""") % {"packages": PACKAGES, "forbidden": FORBIDDEN}
+
+
+def test_runtime_server_client_stay_torch_free(tmp_path):
+    bundle = make_stub_bundle(tmp_path / "stub")
+    proc = subprocess.run([sys.executable, "-c", CHILD, str(bundle)], capture_output=True, text=True,
+                          timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["forbidden"] == [], f"torch-free modules pulled in {report['forbidden']}"
+    assert "ugotme.runtime.engine" in report["imported"] and "ugotme.runtime.text" in report["imported"]
+    assert report["emotion"] is not None
+    if report["failed"]:
+        import warnings
+        warnings.warn(f"modules that failed to import (not a boundary problem): {report['failed']}")

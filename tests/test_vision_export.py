@@ -1,0 +1,126 @@
+"""Vision graph export: MTCNN and face encoder ONNX files with the manifest's signatures, parity
+gates on random and real inputs, and gated static int8 variants."""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+if importlib.util.find_spec("facenet_pytorch") is None:
+    pytest.skip("facenet-pytorch wheel not installed (MTCNN weights)", allow_module_level=True)
+
+from facenet_reference import composed_scene  # noqa: E402
+
+from ugotme.export.mtcnn_nets import load_mtcnn_nets  # noqa: E402
+from ugotme.export.mtcnn_torch import TorchMTCNN  # noqa: E402
+from ugotme.export.onnx_io import ExportError, require  # noqa: E402
+from ugotme.export.vision_export import (OrtNet, _parity_gates, box_agreement_gate,  # noqa: E402
+                                         export_mtcnn, graph_name)
+from ugotme.runtime.manifest import (ROLE_ONET, ROLE_PNET, ROLE_RNET, graph_signature,  # noqa: E402
+                                     sha256_file)
+from ugotme.runtime.sessions import make_session  # noqa: E402
+
+MTCNN_ROLES = (ROLE_PNET, ROLE_RNET, ROLE_ONET)
+
+
+@pytest.fixture(scope="module")
+def nets():
+    return load_mtcnn_nets()
+
+
+@pytest.fixture(scope="module")
+def mtcnn_bundle(tmp_path_factory, nets):
+    folder = tmp_path_factory.mktemp("mtcnn_bundle")
+    return folder, export_mtcnn(folder, int8=True, nets=nets)
+
+
+def test_mtcnn_files_and_signatures(mtcnn_bundle):
+    folder, specs = mtcnn_bundle
+    assert set(specs) == set(MTCNN_ROLES)
+    for role, spec in specs.items():
+        sig = graph_signature(role)
+        assert spec.inputs == list(sig.inputs) and spec.outputs == list(sig.outputs)
+        assert spec.trained and "facenet-pytorch" in spec.weights_source
+        f = spec.files["fp32"]
+        assert f.file == graph_name(role, "fp32") == f"{role}.onnx"
+        assert f.sha256 == sha256_file(folder / f.file)
+        assert f.size_bytes == (folder / f.file).stat().st_size
+        sess = make_session(folder / f.file)
+        assert [i.name for i in sess.get_inputs()] == [t.name for t in sig.inputs]
+        assert [o.name for o in sess.get_outputs()] == [t.name for t in sig.outputs]
+        # Symbolic axes stay symbolic (strings), fixed ones are the declared ints.
+        for got, want in zip(sess.get_inputs(), sig.inputs):
+            assert [isinstance(d, str) for d in got.shape] == [isinstance(d, str) for d in want.shape]
+            assert [d for d in got.shape if isinstance(d, int)] == [d for d in want.shape if isinstance(d, int)]
+
+
+def test_mtcnn_fp32_gates_random_and_real(mtcnn_bundle):
+    _, specs = mtcnn_bundle
+    for role, spec in specs.items():
+        gates = spec.files["fp32"].gates
+        n_out = len(graph_signature(role).outputs)
+        assert len(gates) == 2 * n_out
+        assert sum(g.name.startswith("random") for g in gates) == n_out
+        assert sum(g.name.startswith("real") and "astronaut" in g.inputs for g in gates) == n_out
+        assert all(g.passed and g.value <= 1e-4 and g.threshold == 1e-4 for g in gates)
+
+
+def test_mtcnn_int8_kept_or_rejected_consistently(mtcnn_bundle):
+    folder, specs = mtcnn_bundle
+    for role, spec in specs.items():
+        path = folder / graph_name(role, "int8")
+        if spec.int8_status == "kept":
+            f = spec.files["int8"]
+            assert path.is_file() and f.quantization == "static-qdq" and f.precision == "int8"
+            assert f.sha256 == sha256_file(path)
+            assert {g.metric for g in f.gates} == {"max_abs_diff", "box_iou_min"}
+            assert all(g.passed for g in f.gates)
+        else:
+            assert spec.int8_status.startswith("rejected: ") and "threshold" in spec.int8_status
+            assert "int8" not in spec.files and not path.exists()
+
+
+def test_onnx_cascade_equals_torch_cascade_on_scene(mtcnn_bundle, nets):
+    """The three fp32 graphs dropped into the torch cascade find the same faces (dynamic axes)."""
+    folder, specs = mtcnn_bundle
+    onnx_nets = tuple(OrtNet(folder / specs[r].files["fp32"].file) for r in MTCNN_ROLES)
+    scene = composed_scene()
+    want = TorchMTCNN(nets).detect(scene)
+    got = TorchMTCNN(onnx_nets).detect(scene)
+    assert len(got[0]) == len(want[0]) == 4
+    np.testing.assert_allclose(got[0], want[0], atol=1e-2)
+    np.testing.assert_allclose(got[1], want[1], atol=1e-5)
+    np.testing.assert_allclose(got[2], want[2], atol=1e-2)
+
+
+def test_parity_gate_catches_a_different_module(mtcnn_bundle, nets):
+    folder, specs = mtcnn_bundle
+    other = copy.deepcopy(nets[1])
+    with torch.no_grad():
+        other.dense5_2.bias.add_(0.01)
+    x = torch.rand(3, 3, 24, 24) * 2 - 1
+    gates = _parity_gates(folder / specs[ROLE_RNET].files["fp32"].file, other, "crops",
+                          ["reg", "prob"], x, "random", "uniform")
+    assert not gates[0].passed and gates[0].value == pytest.approx(0.01, rel=1e-2)
+    assert gates[1].passed
+    with pytest.raises(ExportError, match="reg onnx vs torch"):
+        require(gates, "mtcnn_rnet fp32")
+
+
+def test_export_needs_a_face(tmp_path, nets):
+    with pytest.raises(ExportError, match="no R-/O-Net candidate crops"):
+        export_mtcnn(tmp_path, real_image=np.full((96, 128, 3), 127, np.uint8), nets=nets)
+
+
+def test_box_agreement_gate():
+    boxes = np.array([[0, 0, 10, 10], [20, 20, 40, 40]], np.float32)
+    g = box_agreement_gate("x", boxes[::-1] + 0.2, boxes, 0.9, "unit")
+    assert g.passed and 0.9 < g.value < 1
+    g = box_agreement_gate("x", boxes[:1], boxes, 0.9, "unit")
+    assert not g.passed and g.value == 0.0
+    assert box_agreement_gate("x", boxes[:0], boxes[:0], 0.9, "unit").passed
