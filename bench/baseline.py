@@ -8,10 +8,13 @@ to [-1, 1), subtract the first face (neutral normalisation), then the torch VL2E
 text padded to ``text_max_tokens`` (256) and the faces padded to ``max_frames`` (100) slots:
 InceptionResnetV1 on the real frames, the RoBERTa/MiniLM text encoder, the fusion head.
 
-The torch model is rebuilt exactly as the exporter built the bundle (the default and paper-size
-sources are deterministic: seed 0), and :meth:`TorchBaseline.parity` checks it against the
-bundle's fp32 ONNX graphs so the report can show that both sides really run the same weights.
-Bundles from a user checkpoint are not rebuilt here (``BaselineUnavailable``).
+The torch model is rebuilt as the exporter built the bundle (``export.bundle_writer``'s default
+and paper-size sources: real MiniLM / seeded RoBERTa-large-shaped text encoder, seeded fusion),
+and the face encoder's weights are copied from the bundle's own fp32 graph (the exporter draws
+its random InceptionResnetV1 before seeding, so it cannot be redrawn); :meth:`TorchBaseline.parity`
+then checks text states, face embeddings and fusion logits against the bundle's fp32 ONNX graphs,
+so the report shows that both sides run the same weights. Bundles from a user checkpoint are not
+rebuilt here (``BaselineUnavailable``).
 
 Needs the export extra (torch, transformers); torch threads are pinned with
 ``torch.set_num_threads``.
@@ -70,6 +73,75 @@ class TurnSplit:
     faces: int
 
 
+def _onnx_tensors(path: Path) -> tuple[Any, dict[str, np.ndarray]]:
+    """The graph of an ONNX file and its constant tensors (initializers and Constant nodes) by name."""
+    import onnx  # noqa: PLC0415
+    from onnx import numpy_helper  # noqa: PLC0415
+
+    model = onnx.load(str(path))
+    tensors = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    for node in model.graph.node:
+        if node.op_type == "Constant":
+            for attr in node.attribute:
+                if attr.name == "value":
+                    tensors[node.output[0]] = numpy_helper.to_array(attr.t)
+    aliases = [n for n in model.graph.node if n.op_type == "Identity"]  # deduplicated constants
+    changed = True
+    while changed:
+        changed = False
+        for node in aliases:
+            if node.input[0] in tensors and node.output[0] not in tensors:
+                tensors[node.output[0]] = tensors[node.input[0]]
+                changed = True
+    return model.graph, {k: np.array(v) for k, v in tensors.items()}
+
+
+def load_face_encoder_from_onnx(encoder: Any, path: Path) -> None:
+    """Copy the weights of a bundle's fp32 ``face_encoder.onnx`` into a torch InceptionResnetV1.
+
+    The exporter folds each BatchNorm into the conv before it; the graph's Conv nodes come in the
+    order of the module's Conv2d layers. Each folded conv goes back into its ``BasicConv2d`` with
+    the BatchNorm made an exact identity plus the folded bias (weight 1, mean 0, variance
+    1 - eps, so the scale is exactly 1); ``last_linear`` and ``last_bn`` are copied as they are.
+    Raises BaselineUnavailable when the graph does not line up with the module.
+    """
+    import torch  # noqa: PLC0415
+    from torch import nn  # noqa: PLC0415
+
+    graph, tensors = _onnx_tensors(path)
+    convs = [n for n in graph.node if n.op_type == "Conv"]
+    bn_of = {id(m.conv): m.bn for m in encoder.modules() if hasattr(m, "conv") and hasattr(m, "bn")}
+    layers = [m for m in encoder.modules() if isinstance(m, nn.Conv2d)]
+    if len(convs) != len(layers):
+        raise BaselineUnavailable(f"{path.name}: {len(convs)} Conv nodes for {len(layers)} Conv2d layers")
+    with torch.no_grad():
+        for node, conv in zip(convs, layers):
+            w = tensors.get(node.input[1])
+            b = tensors.get(node.input[2]) if len(node.input) > 2 else None
+            if w is None or tuple(w.shape) != tuple(conv.weight.shape):
+                raise BaselineUnavailable(f"{path.name}: conv {node.name} does not match {tuple(conv.weight.shape)}")
+            conv.weight.copy_(torch.from_numpy(w))
+            bias = torch.from_numpy(b) if b is not None else torch.zeros(w.shape[0])
+            bn = bn_of.get(id(conv))
+            if bn is not None:
+                bn.weight.fill_(1.0)
+                bn.bias.copy_(bias)
+                bn.running_mean.zero_()
+                bn.running_var.fill_(1.0 - bn.eps)
+            elif conv.bias is not None:
+                conv.bias.copy_(bias)
+        matmul = next((n for n in graph.node if n.op_type in ("MatMul", "Gemm")), None)
+        lw = tensors.get(matmul.input[1]) if matmul is not None else None
+        if lw is None or tuple(lw.shape[::-1]) != tuple(encoder.last_linear.weight.shape):
+            raise BaselineUnavailable(f"{path.name}: no last_linear weight of the expected shape")
+        encoder.last_linear.weight.copy_(torch.from_numpy(np.ascontiguousarray(lw.T)))
+        for name in ("weight", "bias", "running_mean", "running_var"):
+            value = tensors.get(f"last_bn.{name}")
+            if value is None:
+                raise BaselineUnavailable(f"{path.name}: last_bn.{name} missing")
+            getattr(encoder.last_bn, name).copy_(torch.from_numpy(value))
+
+
 class TorchBaseline:
     """The torch VL2E of a bundle plus TorchMTCNN (see the module docstring)."""
 
@@ -103,6 +175,10 @@ class TorchBaseline:
             t0 = time.perf_counter()
             src = _load_source(opts, meld_dir, Path(tmp))
             log.info("baseline: rebuilt the %s torch model in %.1f s", source, time.perf_counter() - t0)
+        # The exporter's random face-encoder init is not reproducible across processes (it is drawn
+        # before seeding), so take the bundle's own face-encoder weights from its fp32 graph.
+        face_file = Path(bundle_dir) / manifest.graphs["face_encoder"].files["fp32"].file
+        load_face_encoder_from_onnx(src.model.vision_encoder, face_file)
         return cls(src.model, manifest, label)
 
     # --- same weights? ----------------------------------------------------------------------

@@ -83,7 +83,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--precision", default="auto", choices=["auto", "fp32", "int8"],
                    help="precision of the end-to-end server (auto: int8 where the bundle kept it)")
     p.add_argument("--baseline-turns", type=int, default=None,
-                   help="timed baseline turns per bundle (default 3, quick 1): each computes up to 100 "
+                   help="timed baseline turns per bundle (default 2, quick 1): each computes up to 100 "
                         "frames in torch eager and takes tens of seconds on 2 cores")
     p.add_argument("--meld-dir", type=Path, default=None,
                    help="MELD csv folder for real dialogue text (default $UGOTME_MELD_DIR or ../shared/data/meld)")
@@ -130,15 +130,15 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
     t0 = time.monotonic()
     text = load_dialogues(opts.meld_dir)
     plan = TimingPlan(warmup=1, runs=5, min_runs=3, max_seconds=1.5) if opts.quick else \
-        TimingPlan(warmup=3, runs=30, min_runs=5, max_seconds=12.0)
+        TimingPlan(warmup=3, runs=20, min_runs=5, max_seconds=8.0)
     stage_opts = StageOptions(threads=opts.threads, plan=plan, frame_count=4 if opts.quick else 10)
     stream_opts = StreamOptions(
         turns=opts.turns if opts.turns is not None else (3 if opts.quick else 20),
         warmup_turns=1 if opts.quick else 2, idle_seconds=2.0 if opts.quick else 8.0,
         turn_seconds=opts.turn_seconds, soak_minutes=opts.soak_minutes, precision=opts.precision,
         distinct_frames=10 if opts.quick else 50)
-    baseline_plan = TimingPlan(warmup=0 if opts.quick else 1,
-                               runs=opts.baseline_turns or (1 if opts.quick else 3), min_runs=1,
+    # No warm-up turn: the torch stage rows ran the same models just before; each turn is ~30 s.
+    baseline_plan = TimingPlan(warmup=0, runs=opts.baseline_turns or (1 if opts.quick else 2), min_runs=1,
                                max_seconds=0.0)
     baseline_frames = 5 if opts.quick else 100
     meta: dict[str, Any] = {

@@ -116,9 +116,20 @@ def format_table(rows: Sequence[Row]) -> str:
     return "\n".join(lines)
 
 
+def _strict(obj: Any) -> Any:
+    """NaN/inf -> None and tuples -> lists, so the file is strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    return obj
+
+
 def write_json(path: Path, rows: Sequence[Row], meta: dict[str, Any]) -> None:
-    data = {"report_version": REPORT_VERSION, **meta, "rows": [r.as_dict() for r in rows]}
-    Path(path).write_text(json.dumps(data, indent=1, allow_nan=True) + "\n", encoding="utf-8")
+    data = _strict({"report_version": REPORT_VERSION, **meta, "rows": [r.as_dict() for r in rows]})
+    Path(path).write_text(json.dumps(data, indent=1, allow_nan=False) + "\n", encoding="utf-8")
     log.info("wrote %s (%d rows)", path, len(rows))
 
 
@@ -141,7 +152,7 @@ def write_plot(path: Path, rows: Sequence[Row], title: str = "ugotme latency dis
                              gridspec_kw={"height_ratios": heights}, squeeze=False)
     for ax, (group, grows) in zip(axes[:, 0], groups.items()):
         labels = [f"{r.bundle}: {r.name}" if r.bundle else r.name for r in grows]
-        ax.boxplot([r.samples for r in grows], vert=False, whis=(1, 99), showfliers=True,
+        ax.boxplot([r.samples for r in grows], orientation="horizontal", whis=(1, 99), showfliers=True,
                    flierprops={"markersize": 2})
         ax.set_yticks(range(1, len(grows) + 1), labels, fontsize=7)
         ax.set_xscale("log")

@@ -16,6 +16,7 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 import onnxruntime as ort
 
+from ..runtime.active_speaker import choose_active
 from ..runtime.bundle import check_graph
 from ..runtime.face_encoder import FaceEncoder
 from ..runtime.face_preprocess import FacePreprocessor, NeutralNormaliser
@@ -161,7 +162,8 @@ class OrtStages:
                           time_calls(lambda: engine_det.detect(nxt(), "BGR"), plan), self.label,
                           f"detect_max_side {ENGINE_DETECT_MAX_SIDE}, precision auto"
                           f"{' (int8 R/O-Net where kept)' if has_int8 else ''}")
-        self.release(ROLE_PNET), self.release(ROLE_RNET), self.release(ROLE_ONET)
+        for role in MTCNN_ROLES:
+            self.release(role)
 
         for precision in self.precisions(ROLE_FACE):
             enc = FaceEncoder(self.session(ROLE_FACE, precision), m.graphs[ROLE_FACE], max_batch=64)
@@ -172,6 +174,7 @@ class OrtStages:
                                   [s / b for s in samples], self.label,
                                   f"batch of {b} real face deltas; ms per face", batch=b)
         self.release(ROLE_FACE)
+        yield self.vision_per_frame_row(inputs)
 
         for precision in self.precisions(ROLE_TEXT):
             enc_t = TextEncoder(self.session(ROLE_TEXT, precision), m.graphs[ROLE_TEXT])
@@ -184,6 +187,42 @@ class OrtStages:
                                   time_calls(lambda: enc_t.encode(ids, mask), plan), self.label,
                                   "batch 1, real text", tokens=t)
         yield from self._turn_path_rows(inputs)
+
+    def vision_per_frame_row(self, inputs: StageInputs, batch: int = 8) -> Row:
+        """The vision worker's work per 1280x720 frame as the engine does it, on ONE thread:
+        decode, cascade at ``detect_max_side`` 640 (auto precision), active face (x-centred,
+        confident), crop, neutral delta, face encoder (auto precision) in batches of ``batch``.
+        25 FPS needs <= 40 ms per frame on the worker's one core."""
+        one = OrtStages(self.path, self.label, StageOptions(threads=1, plan=self.options.plan))
+        det = one.detector("auto", ENGINE_DETECT_MAX_SIDE)
+        m = self.manifest
+        face_prec = "int8" if "int8" in self.precisions(ROLE_FACE) else "fp32"
+        enc = FaceEncoder(one.session(ROLE_FACE, face_prec), m.graphs[ROLE_FACE], max_batch=batch)
+        pre = FacePreprocessor(m.face)
+        frames = inputs.jpegs["1280x720"]
+        out = np.empty((batch, *pre.shape), np.float32)
+        state = {"i": 0}
+
+        def group() -> None:
+            norm = NeutralNormaliser(m.face)
+            for k in range(batch):
+                frame = decode_frame(frames[state["i"] % len(frames)], "jpeg")
+                state["i"] += 1
+                faces = det.detect(frame.image, frame.channel_order)
+                pick = choose_active(faces, frame.width, min_confidence=m.face.min_confidence,
+                                     min_size=m.face.min_size)
+                if pick is None:
+                    raise RuntimeError("no active face in a benchmark frame")
+                pre.preprocess(frame.image, faces[pick].box, frame.channel_order, out=out[k])
+            enc.encode(norm.apply(out, out=out))
+
+        plan = self.options.plan
+        samples = time_calls(group, TimingPlan(plan.warmup, max(plan.min_runs, plan.runs // 4), plan.min_runs,
+                                               plan.max_seconds))
+        return latency_row("vision worker per frame (engine setting, 1 thread)", "stage",
+                           [s / batch for s in samples], self.label,
+                           f"decode + MTCNN at {ENGINE_DETECT_MAX_SIDE} px (auto precision) + active face + crop + "
+                           f"{face_prec} face encoder in batches of {batch}; 25 FPS needs <= 40 ms", batch=batch)
 
     def _turn_path_rows(self, inputs: StageInputs) -> Iterator[Row]:
         plan = self.options.plan

@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import selectors
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -66,15 +68,27 @@ class ServerProcess:
     def __init__(self, bundle: Path, precision: str, log_file: Optional[Path] = None,
                  start_timeout_s: float = 600.0) -> None:
         cmd = [sys.executable, "-m", "ugotme.bench.server_process", str(bundle), "--precision", precision]
-        self._log = open(log_file, "ab") if log_file else subprocess.DEVNULL  # noqa: SIM115
+        self._own_log = log_file is None
+        if log_file is None:
+            fd, name = tempfile.mkstemp(prefix="ugotme-bench-server-", suffix=".log")
+            os.close(fd)
+            log_file = Path(name)
+        self.log_file = Path(log_file)
+        self._log = open(self.log_file, "ab")  # noqa: SIM115 (closed in close())
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log)
         try:
             self.info = self._ready(start_timeout_s)
         except BaseException:
-            self.close()
+            self.close(keep_log=True)
             raise
         self.pid: int = int(self.info["pid"])
         self.threads: dict[str, int] = dict(self.info.get("threads", {}))
+
+    def log_tail(self, lines: int = 20) -> str:
+        try:
+            return "\n".join(self.log_file.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
 
     def _ready(self, timeout: float) -> dict[str, Any]:
         sel = selectors.DefaultSelector()
@@ -83,7 +97,9 @@ class ServerProcess:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise StreamError(f"server process exited with {self.proc.returncode} before it was ready")
+                self._log.flush()
+                raise StreamError(f"server process exited with {self.proc.returncode} before it was ready; "
+                                  f"its log ({self.log_file}):\n{self.log_tail()}")
             if sel.select(timeout=0.5):
                 line = self.proc.stdout.readline()
                 if not line:
@@ -94,7 +110,7 @@ class ServerProcess:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
-    def close(self) -> None:
+    def close(self, keep_log: bool = False) -> None:
         if self.proc.stdin is not None and not self.proc.stdin.closed:
             try:
                 self.proc.stdin.close()
@@ -106,14 +122,15 @@ class ServerProcess:
             log.warning("server process %d did not stop; killing it", self.proc.pid)
             self.proc.kill()
             self.proc.wait(timeout=10)
-        if self._log is not subprocess.DEVNULL:
-            self._log.close()
+        self._log.close()
+        if self._own_log and not keep_log and self.proc.returncode == 0:
+            self.log_file.unlink(missing_ok=True)
 
     def __enter__(self) -> "ServerProcess":
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self.close(keep_log=exc_type is not None)
 
 
 @dataclass
@@ -241,7 +258,7 @@ def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOpti
             streamer.stop()
             link.close()
         if not server.alive():
-            raise StreamError("the server process died during the run")
+            raise StreamError(f"the server process died during the run; its log:\n{server.log_tail()}")
     rows.extend(_rows(label, size, raw, options))
     return rows, raw
 

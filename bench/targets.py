@@ -45,7 +45,12 @@ def evaluate(rows: Sequence[Any], meta: dict[str, Any]) -> list[dict[str, Any]]:
         paper = info.get("name") == "ugotme-paper-size"
         e2e = next((r for r in mine if r.name.startswith("turn end -> command")), None)
         if e2e is not None and e2e.latency is not None:
-            scope = "target set for paper-size int8 masked" if paper else "paper-size target, shown for reference"
+            if paper and info.get("variant") == "masked" and info.get("padding") == "dynamic":
+                scope = "the target's configuration"
+            elif paper:
+                scope = "reference-exact mode, reported beside the target"
+            else:
+                scope = "paper-size target, shown for comparison"
             out.append(_target("turn end -> command p50", label, e2e.latency.median, TURN_P50_MS, False, "ms", scope))
             out.append(_target("turn end -> command p95", label, e2e.latency.p95, TURN_P95_MS, False, "ms", scope))
             if e2e.ratio is not None:

@@ -207,7 +207,6 @@ def build_bundle(opts: ExportOptions) -> Manifest:
     if out.exists() and not opts.overwrite:
         raise BundleError(f"{out} exists; choose another --out or pass --overwrite to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
     progress = _Progress(total=8)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:

@@ -70,6 +70,16 @@ class EvalResult:
     seconds: float = 0.0
     bundle_version: str = ""
     untrained_components: list[str] = field(default_factory=list)
+    precisions: dict[str, str] = field(default_factory=dict)  # role -> precision of the file run
+
+
+def chosen_precisions(bundle_dir: Path, precision: str) -> dict[str, str]:
+    """Which precision each graph runs with under ``precision`` (as the runtime chooses files)."""
+    from ugotme.runtime.manifest import Manifest
+
+    m = Manifest.load(Path(bundle_dir))
+    return {role: ("int8" if precision in ("auto", "int8") and "int8" in g.files else "fp32")
+            for role, g in m.graphs.items()}
 
 
 def _clip_frames(videos_dir: Path, key: str) -> list[np.ndarray]:
@@ -129,7 +139,8 @@ def evaluate_bundle(opts: EvalOptions) -> EvalResult:
     gold = [LABELS.index(p.gold) for p in preds]
     pred = [LABELS.index(p.predicted) for p in preds]
     result = EvalResult(f1_report(gold, pred), preds, sum(p.used_faces for p in preds),
-                        time.monotonic() - t0, version, untrained)
+                        time.monotonic() - t0, version, untrained,
+                        chosen_precisions(Path(opts.bundle_dir), opts.precision))
     log.info("MELD %s through %s (%s, %s prompt): w-F1 %.2f over %d utterances in %.0f s", opts.split,
              version, opts.precision, opts.prompt, result.report.weighted_f1, len(preds), result.seconds)
     if opts.predictions is not None:
@@ -139,6 +150,7 @@ def evaluate_bundle(opts: EvalOptions) -> EvalResult:
             "bundle": str(opts.bundle_dir), "bundle_version": version, "split": opts.split,
             "precision": opts.precision, "prompt": opts.prompt, "faces_used": result.faces_used,
             "untrained_components": untrained, "seconds": round(result.seconds, 1),
+            "graph_precisions": result.precisions,
             "report": asdict(result.report)}, indent=2) + "\n", encoding="utf-8")
     return result
 

@@ -25,10 +25,12 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import onnxruntime as ort
 import torch
 
 from ugotme.runtime.manifest import (ROLE_FUSION, FusionConfig, GateRecord, GraphSignature, GraphSpec,
                                      graph_signature)
+from ugotme.runtime.sessions import SessionOptions, make_session
 from ugotme.runtime.text import pad_batch
 
 from .onnx_io import ExportError, agreement_gate, export_onnx, graph_file, max_abs_gate, require, run_onnx
@@ -41,6 +43,7 @@ INT8_FILE = "fusion.int8.onnx"
 PADDINGS: tuple[str, ...] = ("exact", "dynamic")
 LOGIT_TOLERANCE = 1e-4  # fp32 ONNX vs torch, max abs logit difference (issue 2, item 5)
 FRAME_COUNTS: tuple[int, ...] = (0, 1, 7, 100)  # whole-forward gate: short sequences and padding
+REAL_HEAD_ROWS = 8  # real prompts for the head-alone gate (the agreement/int8 gates use them all)
 # Reference variant, dynamic vs exact padding on real inputs: the padding quirk moves logits by up
 # to ~1e-2 in trained models; the argmax must agree almost everywhere.
 DYNAMIC_AGREEMENT_MIN = 0.95
@@ -102,12 +105,21 @@ def random_feeds(vl2e: VL2E, padding: str, seed: int = 0) -> dict[str, np.ndarra
                   frame_mask([0, min(5, slots), slots], slots))
 
 
-def text_states_onnx(text_file: Path, rows: Sequence[np.ndarray], pad_id: int, pad_to: int | None
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def _session(path: Path) -> ort.InferenceSession:
+    """One session per graph and gate function (creating one per run costs seconds on big graphs)."""
+    return make_session(Path(path), SessionOptions(intra_op_threads=2))
+
+
+def _run(graph: Path | ort.InferenceSession, feeds: dict[str, np.ndarray]) -> np.ndarray:
+    sess = graph if isinstance(graph, ort.InferenceSession) else _session(graph)
+    return sess.run(None, feeds)[0]
+
+
+def text_states_onnx(text_file: Path | ort.InferenceSession, rows: Sequence[np.ndarray], pad_id: int,
+                     pad_to: int | None) -> tuple[np.ndarray, np.ndarray]:
     """Token rows -> (states (B, T, H), mask (B, T)) through the exported text encoder."""
     ids, mask = pad_batch(list(rows), pad_to, pad_id)
-    states = run_onnx(text_file, {"input_ids": ids, "attention_mask": mask})[0]
-    return states, mask
+    return _run(text_file, {"input_ids": ids, "attention_mask": mask}), mask
 
 
 def export_fusion(vl2e: VL2E, bundle_dir: Path, *, padding: str, int8: bool = False,
@@ -136,7 +148,8 @@ def export_fusion(vl2e: VL2E, bundle_dir: Path, *, padding: str, int8: bool = Fa
     exact = c.variant == "reference" and padding == "exact"
     real = None
     if text_file is not None and real_rows:
-        states, mask = text_states_onnx(text_file, real_rows, c.pad_id, c.text_max_tokens if exact else None)
+        head_rows = list(real_rows)[:REAL_HEAD_ROWS]
+        states, mask = text_states_onnx(text_file, head_rows, c.pad_id, c.text_max_tokens if exact else None)
         slots = c.max_frames if exact else 7
         rng = np.random.default_rng(2)
         counts = [(i * 3) % (slots + 1) for i in range(len(states))]
@@ -144,7 +157,7 @@ def export_fusion(vl2e: VL2E, bundle_dir: Path, *, padding: str, int8: bool = Fa
                       frame_mask(counts, slots))
         gates.append(max_abs_gate("logits onnx fp32 vs torch head, real text states", run_onnx(path, real)[0],
                                   _torch_head(vl2e, real), LOGIT_TOLERANCE,
-                                  inputs=f"{len(real_rows)} real MELD prompts through text_encoder.onnx, "
+                                  inputs=f"{len(head_rows)} real MELD prompts through text_encoder.onnx, "
                                          f"padded to {states.shape[1]}; random unit face embeddings"))
     require(gates, "fusion fp32")
     fcfg = FusionConfig(variant=c.variant, padding=padding, text_tokens=c.text_max_tokens,
@@ -179,12 +192,13 @@ def dynamic_vs_exact_gates(vl2e: VL2E, dynamic_file: Path, text_file: Path,
     rng = np.random.default_rng(3)
     counts = [1 + (i % 7) for i in range(len(rows))]
     embeddings = unit_embeddings(rng, (len(rows), c.max_frames, c.face_dim))
-    dyn, ref = [], []
+    text, fusion = _session(text_file), _session(dynamic_file)
+    dyn = []
     for i, row in enumerate(rows):
-        states, mask = text_states_onnx(text_file, [row], c.pad_id, None)
+        states, mask = text_states_onnx(text, [row], c.pad_id, None)
         n = counts[i]
-        dyn.append(run_onnx(dynamic_file, _feeds(states, mask, embeddings[i:i + 1, :n], frame_mask([n], n)))[0])
-    states, mask = text_states_onnx(text_file, rows, c.pad_id, c.text_max_tokens)
+        dyn.append(_run(fusion, _feeds(states, mask, embeddings[i:i + 1, :n], frame_mask([n], n))))
+    states, mask = text_states_onnx(text, rows, c.pad_id, c.text_max_tokens)
     ref = _torch_head(vl2e, _feeds(states, mask, embeddings, frame_mask(counts, c.max_frames)))
     dyn_logits = np.concatenate(dyn)
     what = (f"{len(rows)} real MELD prompts, 1-7 random unit face embeddings each; dynamic = real "
@@ -274,6 +288,7 @@ def whole_forward_gates(vl2e: VL2E, *, text_file: Path, face_file: Path, fusion_
     if not exact:
         batches += [([i], f"alone ({counts[i]} frames)") for i in range(len(counts))]
     all_onnx, all_torch = [], []
+    text, face, fusion = _session(text_file), _session(face_file), _session(fusion_file)
     for idx, label in batches:
         sub_rows = [rows[i] for i in idx]
         sub_counts = [counts[i] for i in idx]
@@ -286,12 +301,12 @@ def whole_forward_gates(vl2e: VL2E, *, text_file: Path, face_file: Path, fusion_
         with torch.no_grad():
             ref = vl2e(torch.from_numpy(ids), torch.from_numpy(vision), torch.from_numpy(fmask)).numpy()
         tmask = (ids != c.pad_id).astype(np.int64)
-        states = run_onnx(text_file, {"input_ids": ids, "attention_mask": tmask})[0]
+        states = _run(text, {"input_ids": ids, "attention_mask": tmask})
         emb = np.zeros((len(idx), slots, c.face_dim), np.float32)
         real = fmask.astype(bool)
         if real.any():
-            emb[real] = run_onnx(face_file, {"faces": vision[real]})[0]
-        got = run_onnx(fusion_file, _feeds(states, tmask, emb, fmask))[0]
+            emb[real] = _run(face, {"faces": vision[real]})
+        got = _run(fusion, _feeds(states, tmask, emb, fmask))
         all_onnx.append(got)
         all_torch.append(ref)
         log.debug("whole forward %s: max |onnx - torch| %.3g", label, float(np.abs(got - ref).max()))

@@ -99,6 +99,7 @@ class TrainOptions:
     bf16: bool = False  # bfloat16 autocast for matmuls (fp32 master weights); fast with AMX/AVX512-BF16
     log_every: int = 50  # optimizer steps between progress lines
     resume: bool = False
+    stop_after_epochs: int = 0  # >0: stop after this many epochs (an interruption; --resume goes on)
     command: str = ""  # the command line that started the run, recorded for the model card
 
     def __post_init__(self) -> None:
@@ -119,8 +120,8 @@ PRESETS: dict[str, dict[str, Any]] = {
                   variant="reference", padding="exact", hidden=768, heads=12, ffn=3072,
                   vision_layers=2, cross_layers=2, dropout=0.1, max_tokens=256, max_frames=100),
     # Two CPU cores: frozen encoder bottom (cached), narrow head, few epochs.
-    "cpu": dict(epochs=4, batch_size=32, accumulation=1, lr=4e-5, lr_new=4e-4, weight_decay=0.05,
-                warmup=0.05, grad_clip=10.0, train_text_layers=2, train_face_encoder=False,
+    "cpu": dict(epochs=3, batch_size=32, accumulation=1, lr=5e-5, lr_new=5e-4, weight_decay=0.05,
+                warmup=0.05, grad_clip=10.0, train_text_layers=1, train_face_encoder=False,
                 variant="masked", padding="dynamic", hidden=256, heads=8, ffn=512,
                 vision_layers=2, cross_layers=2, dropout=0.1, max_tokens=256, max_frames=100,
                 bf16=True),
@@ -585,6 +586,9 @@ def train(opts: TrainOptions) -> TrainResult:
             _save_best(out, model, opts, text_cfg, history, best_epoch, best_f1)
         _write_state(state_path(out), model, optimizer, scheduler, opts, epoch + 1, best_f1, best_epoch,
                      history)
+        if opts.stop_after_epochs and epoch + 1 - start_epoch >= opts.stop_after_epochs:
+            log.info("stopping after epoch %d as asked (resume with --resume)", epoch + 1)
+            break
     if best_state is None and not out.is_file():
         raise TrainError("no epoch ran (resumed a finished run without a checkpoint?)")
     seconds = time.monotonic() - t_start
@@ -606,7 +610,7 @@ def _save_best(out: Path, model: VL2E, opts: TrainOptions, text_cfg: TextConfig,
 def _write_state(path: Path, model: VL2E, optimizer: torch.optim.Optimizer, scheduler: Any,
                  opts: TrainOptions, epoch: int, best_f1: float, best_epoch: int,
                  history: list[EpochRecord]) -> None:
-    sched = {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
+    sched = scheduler.state_dict()  # plain data: lr_lambdas holds None for plain functions
     payload = {"format": STATE_FORMAT, "epoch": epoch, "best_f1": best_f1, "best_epoch": best_epoch,
                "history": [dataclasses.asdict(h) for h in history],
                "options": json.loads(json.dumps(dataclasses.asdict(opts))),
@@ -620,7 +624,7 @@ def _write_state(path: Path, model: VL2E, optimizer: torch.optim.Optimizer, sche
 
 
 # Options that may differ on resume (they do not change what is computed).
-_RESUME_FREE = ("resume", "log_every", "threads", "command", "out")
+_RESUME_FREE = ("resume", "log_every", "threads", "command", "out", "stop_after_epochs")
 
 
 def _read_state(path: Path, opts: TrainOptions) -> dict[str, Any]:

@@ -19,6 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _register_train(sub)
     _register_extract(sub)
     _register_eval(sub)
+    _register_pack(sub)
 
 
 # --- train -------------------------------------------------------------------------------------
@@ -73,11 +74,22 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
                    help="torch threads (on a 2-core machine shared with other jobs, 1 is faster)")
     p.add_argument("--log-every", type=int, default=50, help="optimizer steps between progress lines")
     p.add_argument("--resume", action="store_true", help="continue from <out>.state.pt")
+    p.add_argument("--stop-after-epochs", type=int, default=0,
+                   help="stop after N epochs of this invocation (continue later with --resume)")
     p.set_defaults(func=_run_train)
 
 
+def _command_line() -> str:
+    """The shell command that started this process, when it is the ``ugotme`` console script."""
+    if Path(sys.argv[0]).name in ("ugotme", "__main__.py"):
+        return shlex.join(["ugotme", *sys.argv[1:]])
+    return ""
+
+
 def _run_train(args: argparse.Namespace) -> int:
-    from .train import TrainError, options_for_preset, train
+    from ugotme.runtime.errors import UGotMeError
+
+    from .train import options_for_preset, train
 
     overrides = {k: getattr(args, k) for k in (
         "epochs", "batch_size", "accumulation", "lr", "lr_new", "weight_decay", "warmup", "grad_clip",
@@ -88,9 +100,10 @@ def _run_train(args: argparse.Namespace) -> int:
             args.preset, meld_dir=str(args.meld), text_encoder_dir=str(args.text_encoder),
             out=str(args.out), faces_dir=str(args.faces or ""), seed=args.seed,
             limit_dialogues=args.limit_dialogues, threads=args.threads, log_every=args.log_every,
-            resume=args.resume, command=shlex.join(["ugotme"] + sys.argv[1:]), **overrides)
+            resume=args.resume, stop_after_epochs=args.stop_after_epochs, command=_command_line(),
+            **overrides)
         result = train(opts)
-    except TrainError as exc:
+    except UGotMeError as exc:  # TrainError, MeldError, CheckpointError: say what is wrong
         log.error("%s", exc)
         return 2
     for h in result.history:
@@ -180,7 +193,37 @@ def _run_eval(args: argparse.Namespace) -> int:
     except UGotMeError as exc:
         log.error("%s", exc)
         return 2
-    sys.stdout.write(format_table(result.report, f"MELD {args.split} ({args.precision}, {args.prompt} "
-                                                 f"prompt, {result.faces_used} utterances with faces)")
-                     + "\n")
+    turn_graphs = ", ".join(f"{r} {result.precisions.get(r, '?')}" for r in ("text_encoder", "fusion"))
+    sys.stdout.write(format_table(result.report, f"MELD {args.split} ({turn_graphs}; {args.prompt} prompt; "
+                                                 f"{result.faces_used} utterances with faces)") + "\n")
+    return 0
+
+
+# --- pack-default ------------------------------------------------------------------------------
+
+def _register_pack(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "pack-default", help="turn a training checkpoint into the shipped default weights",
+        description="Write export/default_weights/vl2e_default.pt (only the tensors training changed, "
+                    "float16; the base MiniLM comes from its package at export time) and "
+                    "vl2e_default.json (config, seed, command, per-epoch figures) from a checkpoint "
+                    "written by `ugotme train` with a partly frozen text encoder.")
+    p.add_argument("--checkpoint", required=True, type=Path)
+    p.add_argument("--out", type=Path, default=None, help="default: export/default_weights/vl2e_default.pt")
+    p.set_defaults(func=_run_pack)
+
+
+def _run_pack(args: argparse.Namespace) -> int:
+    from ugotme.runtime.errors import UGotMeError
+
+    from .default_weights import DEFAULT_FILE, write_record, pack_default_weights
+
+    out = args.out or DEFAULT_FILE
+    try:
+        summary = pack_default_weights(args.checkpoint, out)
+        record = write_record(out, summary)
+    except UGotMeError as exc:
+        log.error("%s", exc)
+        return 2
+    log.info("default weights: %s (%.1f MB), record %s", out, summary["bytes"] / 1e6, record)
     return 0

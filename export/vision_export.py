@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -25,7 +25,7 @@ from ugotme.runtime.manifest import (ROLE_ONET, ROLE_PNET, ROLE_RNET, GateRecord
 from .mtcnn_nets import ONet, PNet, RNet, load_mtcnn_nets, weights_source
 from .mtcnn_torch import CascadeTrace, TorchMTCNN
 from .onnx_io import ExportError, export_onnx, graph_file, max_abs_gate, require, run_onnx
-from .quantization import median_latency_ms, quantize_static_qdq, session_outputs
+from .quantization import quantize_static_qdq, session_outputs
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +77,28 @@ def box_agreement_gate(name: str, actual: np.ndarray, expected: np.ndarray, thre
     return GateRecord(name=name, metric="box_iou_min", value=value, threshold=threshold,
                       higher_is_better=True, passed=bool(value >= threshold),
                       inputs=f"{inputs} ({len(e)} faces expected, {len(a)} found)")
+
+
+def relative_deviation_gate(name: str, actual: np.ndarray, expected: np.ndarray, threshold: float,
+                            inputs: str) -> GateRecord:
+    """Largest row deviation ||a_i - e_i|| relative to the median distance ||e_i - e_j|| between
+    different inputs' expected rows (i < j).
+
+    An absolute cosine says little when the model maps every input to nearly the same vector
+    (a randomly initialised encoder does); this says whether quantization moves an embedding by
+    a noticeable share of how far different faces are apart. Needs >= 2 rows.
+    """
+    a = np.asarray(actual, np.float64).reshape(len(actual), -1)
+    e = np.asarray(expected, np.float64).reshape(len(expected), -1)
+    if len(e) < 2:
+        raise ExportError(f"{name}: the relative deviation needs at least 2 inputs")
+    dev = float(np.linalg.norm(a - e, axis=1).max())
+    i, j = np.triu_indices(len(e), k=1)
+    spread = float(np.median(np.linalg.norm(e[i] - e[j], axis=1)))
+    value = dev / spread if spread > 0 else float("inf")
+    return GateRecord(name=name, metric="deviation_over_spread", value=value, threshold=threshold,
+                      higher_is_better=False, passed=bool(value <= threshold),
+                      inputs=f"{inputs} (max deviation {dev:.3g}, median distance between inputs {spread:.3g})")
 
 
 def _parity_gates(path: Path, module: torch.nn.Module, input_name: str, output_names: Sequence[str],
@@ -187,31 +209,55 @@ def export_mtcnn(bundle_dir: Path, *, int8: bool = False, real_image: np.ndarray
 def _mtcnn_int8(bundle_dir: Path, specs: dict[str, GraphSpec], paths: dict[str, Path],
                 nets: tuple[PNet, RNet, ONet], trace: CascadeTrace, reference: TorchMTCNN,
                 image: np.ndarray, image_desc: str) -> None:
-    """Static QDQ int8 per MTCNN graph; each kept only if its own gates pass."""
-    ref_boxes = reference.trace(image).detections.boxes  # type: ignore[union-attr]
+    """Static QDQ int8 per MTCNN graph; each kept only if its own gates pass.
+
+    Calibration: the real image's pyramid levels / candidate crops. Gates on a held-out view of
+    the same photo (mirrored and scaled to 0.8, so other pyramid levels and other crops): face
+    probability deviation per graph, and the whole cascade with only that graph swapped for its
+    int8 file against the fp32 torch cascade, on the image and on the held-out view.
+    """
+    import cv2
+
+    held = np.ascontiguousarray(cv2.resize(image[:, ::-1], None, fx=0.8, fy=0.8,
+                                           interpolation=cv2.INTER_AREA))
+    held_desc = f"{image_desc}, held out: mirrored, scaled 0.8"
+    held_trace = reference.trace(held)
+    ref_boxes = {"image": trace.detections.boxes, "held": held_trace.detections.boxes}  # type: ignore[union-attr]
     calib = {ROLE_PNET: [t.numpy() for t in trace.pyramid],
              ROLE_RNET: _chunks(trace.rnet_crops.numpy(), 64),
              ROLE_ONET: _chunks(trace.onet_crops.numpy(), 64)}
+    evals = {ROLE_PNET: [t.numpy() for t in held_trace.pyramid],
+             ROLE_RNET: _chunks(held_trace.rnet_crops.numpy(), 64),
+             ROLE_ONET: _chunks(held_trace.onet_crops.numpy(), 64)}
     for index, role in enumerate((ROLE_PNET, ROLE_RNET, ROLE_ONET)):
         sig = graph_signature(role)
+        in_name = sig.inputs[0].name
         rel = graph_name(role, "int8")
-        path = quantize_static_qdq(paths[role], bundle_dir / rel, sig.inputs[0].name, calib[role])
-        # Probability deviation on the same real inputs the graph was calibrated on.
+        path = quantize_static_qdq(paths[role], bundle_dir / rel, in_name, calib[role])
+        specs[role].notes = (f"int8: static QDQ (U8S8, per-channel weights, MinMax) calibrated on "
+                             f"{image_desc}: {_calib_desc(role, calib[role])}")
         dev = 0.0
-        for x in calib[role]:
-            p32 = session_outputs(paths[role], {sig.inputs[0].name: x})[-1]
-            p8 = session_outputs(path, {sig.inputs[0].name: x})[-1]
+        for x in evals[role]:
+            p32 = session_outputs(paths[role], {in_name: x})[-1]
+            p8 = session_outputs(path, {in_name: x})[-1]
             dev = max(dev, float(np.abs(p32[:, 1] - p8[:, 1]).max()))
-        gates = [GateRecord(name="real: face prob int8 vs fp32", metric="max_abs_diff", value=dev,
+        gates = [GateRecord(name="held-out real: face prob int8 vs fp32", metric="max_abs_diff", value=dev,
                             threshold=INT8_PROB_TOL, higher_is_better=False,
-                            passed=dev <= INT8_PROB_TOL, inputs=f"{image_desc}: calibration inputs")]
-        # End to end: the torch cascade with only this graph swapped for its int8 file.
+                            passed=dev <= INT8_PROB_TOL, inputs=held_desc)]
         swapped = list(nets)
         swapped[index] = OrtNet(path)  # type: ignore[call-overload]
-        boxes = TorchMTCNN(tuple(swapped)).detect(image)[0]  # type: ignore[arg-type]
-        gates.append(box_agreement_gate("real: cascade faces with int8 graph vs fp32 torch",
-                                        boxes, ref_boxes, INT8_BOX_IOU, image_desc))
+        cascade = TorchMTCNN(tuple(swapped))  # type: ignore[arg-type]
+        for key, img, desc in (("image", image, image_desc), ("held", held, held_desc)):
+            label = "real" if key == "image" else "held-out real"
+            gates.append(box_agreement_gate(f"{label}: cascade faces with int8 graph vs fp32 torch",
+                                            cascade.detect(img)[0], ref_boxes[key], INT8_BOX_IOU, desc))
         _keep_or_reject(specs[role], bundle_dir, rel, gates)
+
+
+def _calib_desc(role: str, arrays: list[np.ndarray]) -> str:
+    if role == ROLE_PNET:
+        return f"{len(arrays)} pyramid levels"
+    return f"{sum(len(a) for a in arrays)} candidate crops"
 
 
 def _chunks(arr: np.ndarray, size: int) -> list[np.ndarray]:
@@ -237,6 +283,7 @@ def _keep_or_reject(spec: GraphSpec, bundle_dir: Path, rel: str, gates: list[Gat
 
 INT8_FACE_COSINE = 0.98  # face encoder int8: smallest cosine similarity to the fp32 embedding
 INT8_FACE_MAX_ABS = 0.05  # face encoder int8: largest embedding element deviation (unit vectors)
+INT8_FACE_REL = 0.1  # face encoder int8: deviation at most 10 % of the distance between inputs
 
 
 def real_face_inputs(image: np.ndarray | None = None, *, count: int = 8, seed: int = 0,
@@ -279,8 +326,11 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
     model: (N, 3, 160, 160) float32 RGB in [-2, 2] (faces or neutral deltas) -> (N, 512).
     calib_faces: real inputs for int8 calibration; real_faces: real inputs for the gates (keep
     them disjoint from ``calib_faces``). None: crops and deltas of the astronaut photo (different
-    jitter seeds for the two sets). int8: static QDQ, kept only if cosine >= 0.98 and max abs
-    deviation <= 0.05 against fp32 on ``real_faces``. measure_speed: put fp32/int8 latencies per
+    jitter seeds for the two sets). int8: static QDQ, kept only if, against fp32 on
+    ``real_faces``, cosine >= 0.98, max abs deviation <= 0.05 and the largest embedding
+    deviation is <= 10 % of the median distance between different inputs' embeddings (a
+    randomly initialised encoder maps all faces to nearly one vector, so int8 noise is as large
+    as the signal and int8 is rejected for it). measure_speed: put fp32/int8 latencies per
     face (batch 1 and 8, 1 and 2 threads) into ``GraphSpec.notes``.
     """
     from ugotme.runtime.manifest import ROLE_FACE
@@ -314,13 +364,16 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
         calib_faces = real_face_inputs(count=8, seed=seed + 2, detector=detector)
     rel8 = graph_name(ROLE_FACE, "int8")
     path8 = quantize_static_qdq(path, bundle_dir / rel8, in_name, _chunks(calib_faces, 4))
+    spec.notes = (f"int8: static QDQ (U8S8, per-channel weights, MinMax) calibrated on "
+                  f"{len(calib_faces)} real face crops/deltas")
     e32 = session_outputs(path, {in_name: real_faces})[0]
     e8 = session_outputs(path8, {in_name: real_faces})[0]
     gates8 = [cosine_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_COSINE, real_desc),
-              max_abs_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_MAX_ABS, real_desc)]
+              max_abs_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_MAX_ABS, real_desc),
+              relative_deviation_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_REL, real_desc)]
     _keep_or_reject(spec, bundle_dir, rel8, gates8)
     if measure_speed:
-        spec.notes = "; ".join(f"{k}: {v:.2f} ms/face" for k, v in face_encoder_latency(
+        spec.notes += "; latency " + "; ".join(f"{k}: {v:.2f} ms/face" for k, v in face_encoder_latency(
             bundle_dir / rel, bundle_dir / rel8 if "int8" in spec.files else None,
             real_faces).items())
     return spec
@@ -329,13 +382,28 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
 def face_encoder_latency(fp32_path: Path, int8_path: Path | None, faces: np.ndarray,
                          batches: Sequence[int] = (1, 8), threads: Sequence[int] = (1, 2),
                          repeats: int = 10) -> dict[str, float]:
-    """Median ms per face for each precision x batch x intra-op threads (spinning off)."""
-    out: dict[str, float] = {}
+    """Median ms per face for each precision x batch x intra-op threads (spinning off).
+
+    Configurations are run round-robin (one run each per round) so that load from other
+    processes on the host hits all of them alike.
+    """
+    import time
+
+    from ugotme.runtime.sessions import SessionOptions, make_session
+
     files = {"fp32": fp32_path, **({"int8": int8_path} if int8_path is not None else {})}
+    runs = {}
     for prec, p in files.items():
-        for b in batches:
-            x = np.ascontiguousarray(np.resize(faces, (b, *faces.shape[1:])), dtype=np.float32)
-            for t in threads:
-                ms = median_latency_ms(p, {"faces": x}, threads=t, repeats=repeats)
-                out[f"{prec} batch {b} threads {t}"] = ms / b
-    return out
+        for t in threads:
+            sess = make_session(Path(p), SessionOptions(intra_op_threads=t))
+            for b in batches:
+                x = np.ascontiguousarray(np.resize(faces, (b, *faces.shape[1:])), dtype=np.float32)
+                runs[f"{prec} batch {b} threads {t}"] = (sess, {"faces": x}, b)
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    for round_ in range(repeats + 2):
+        for key, (sess, feeds, b) in runs.items():
+            t0 = time.perf_counter()
+            sess.run(None, feeds)
+            if round_ >= 2:  # the first two rounds warm up
+                times[key].append((time.perf_counter() - t0) * 1e3 / b)
+    return {k: float(np.median(v)) for k, v in times.items()}

@@ -39,26 +39,27 @@ def nms(boxes: np.ndarray, scores: np.ndarray, threshold: float, mode: str = NMS
     if mode not in (NMS_UNION, NMS_MIN):
         raise ValueError(f"nms mode {mode!r} not in ({NMS_UNION!r}, {NMS_MIN!r})")
     one = 1.0 if mode == NMS_MIN else 0.0
-    x1, y1, x2, y2 = (boxes[:, k].astype(np.float64) for k in range(4))
-    area = (x2 - x1 + one) * (y2 - y1 + one)
     order = np.argsort(-np.asarray(scores, np.float64), kind="stable")
+    # coordinates in score order, so each pass works on contiguous slices of the survivors
+    x1, y1, x2, y2 = (boxes[order, k].astype(np.float64) for k in range(4))
+    area = (x2 - x1 + one) * (y2 - y1 + one)
     keep = np.empty(n, np.int64)
     count = 0
-    while order.size:
-        i = order[0]
-        keep[count] = i
+    alive = np.arange(n)
+    while alive.size:
+        i = alive[0]
+        keep[count] = order[i]
         count += 1
-        rest = order[1:]
-        w = np.maximum(0.0, np.minimum(x2[i], x2[rest]) - np.maximum(x1[i], x1[rest]) + one)
-        h = np.maximum(0.0, np.minimum(y2[i], y2[rest]) - np.maximum(y1[i], y1[rest]) + one)
-        inter = w * h
+        rest = alive[1:]
+        w = np.minimum(x2[i], x2[rest]) - np.maximum(x1[i], x1[rest]) + one
+        h = np.minimum(y2[i], y2[rest]) - np.maximum(y1[i], y1[rest]) + one
+        inter = np.maximum(w, 0.0) * np.maximum(h, 0.0)
         if mode == NMS_MIN:
             denom = np.minimum(area[i], area[rest])
         else:
             denom = area[i] + area[rest] - inter
-        with np.errstate(divide="ignore", invalid="ignore"):
-            overlap = np.where(denom > 0, inter / denom, 0.0)
-        order = rest[overlap <= threshold]
+        # zero-area boxes: inter is 0 too, so the overlap is 0 (no division by zero)
+        alive = rest[inter <= threshold * np.maximum(denom, 1e-12)]
     return keep[:count]
 
 
@@ -199,7 +200,8 @@ def area_resize_windows(integral: np.ndarray, windows: np.ndarray, out_h: int, o
     flat = integral.reshape(-1, integral.shape[2])
     ylo, yhi = ylo[:, :, None] * stride, yhi[:, :, None] * stride
     xlo, xhi = xlo[:, None, :], xhi[:, None, :]
-    sums = flat[yhi + xhi] - flat[ylo + xhi]  # (N, out_h, out_w, C)
-    sums -= flat[yhi + xlo]
-    sums += flat[ylo + xlo]
+    # np.take along axis 0 is several times faster than fancy indexing for these row gathers
+    sums = np.take(flat, yhi + xhi, axis=0) - np.take(flat, ylo + xhi, axis=0)  # (N, out_h, out_w, C)
+    sums -= np.take(flat, yhi + xlo, axis=0)
+    sums += np.take(flat, ylo + xlo, axis=0)
     return sums.astype(np.float32) / count[:, :, :, None]

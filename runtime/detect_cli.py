@@ -130,7 +130,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files (JPEG, PNG, ...)")
     p.add_argument("--detect-max-side", type=_positive_int, default=None, metavar="PX",
                    help="detect on a copy shrunk to this longer side and map boxes back: faster "
-                        "(about 4x at 640 for a 1280x720 frame) but the smallest face found grows "
+                        "(about 2.7x at 640 for a 1280x720 frame) but the smallest face found grows "
                         "by the same factor (20 px -> 40 px); default: full resolution")
     p.add_argument("--threads", type=_positive_int, default=2,
                    help="onnxruntime intra-op threads per graph (default 2)")

@@ -12,13 +12,15 @@ Times are seconds on the clock the robot stamps its frames and turns with.
 Threads. ``push_frame`` (one thread) only copies the bytes into the preallocated ring buffer and
 never waits for inference. A vision worker thread processes new frames as they arrive (decode ->
 MTCNN -> running speaker track -> crop -> speculative face encoding, batched; see ``vision.py``).
-``on_turn`` / ``reset`` (another thread; turns are serialised) have priority: a turn raises a flag
-the worker checks between frames, waits for the frame in flight (``vision_wait_ms``), then does
-the rest itself with the worker paused: the window's frames the worker has not reached and any
-face encodings it could not reuse (``vision_tail_ms``), then tokenizer, text encoder, fusion and
-policy. With ``worker=False`` all vision work happens at the end of the turn (tests, ablation);
-the result is the same. Under load (more than ``stride_backlog`` frames waiting) the worker
-strides frames and counts them; strided frames are not used.
+``on_turn`` / ``reset`` (another thread; turns are serialised) have priority: a turn first raises
+a flag the worker checks between frames and runs the tokenizer and text encoder while the worker
+finishes the frame in flight; then it takes the vision lock (``vision_wait_ms``: what is left of
+that wait), processes the window's frames the worker has not reached and encodes the faces whose
+speculative embeddings it cannot reuse (``vision_tail_ms``), and runs fusion and policy with the
+worker paused. With ``worker=False`` all vision work happens at the end of the turn (tests,
+ablation); the result is the same as with the worker when nothing is strided. Under load (more
+than ``stride_backlog`` frames waiting) the worker strides frames, and at a turn's end at most
+``tail_max_frames`` unprocessed frames are processed; strided frames are counted and not used.
 
 A turn's frames are those with ``start <= timestamp <= end`` (``start = end - duration`` when
 start is None), whatever order they arrived in (frames are kept sorted by timestamp; late frames
@@ -34,6 +36,7 @@ buffered frames and the context are kept.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import numbers
@@ -91,7 +94,18 @@ class EngineOptions:
     frame_selection: "first" (the first max_frames face frames, as in training) | "uniform".
     max_frames / context_turns: None = the manifest's values.
     vision_stride: "auto" (stride when more than stride_backlog frames wait) | "off".
+    tail_max_frames: with the worker on and vision_stride "auto", at most this many of a turn's
+      frames the worker has not reached are processed at the turn's end (spread uniformly, the
+      rest counted as strided): bounds the turn latency when the worker lags. "off" does them all.
     worker: False runs all vision work at the end of each turn.
+    neutral_anchor: "window" (default, as in training): the neutral face is the first face of the
+      turn's own frames; the worker's speculative encodings are reused only when that face is the
+      first one it saw after the previous turn, otherwise the turn's faces are encoded at its end
+      (measured with the default bundle, int8, on this loaded 2-core host: a 25-face turn after
+      a gap took 1.2 s of tail encoding, against 2 ms with "segment"). "segment": the speaker's first face since the
+      previous turn ended (their listening face just before speaking) when it overlaps the turn's
+      first face; every face is then encoded while it streams in. Differs from training in which
+      frame is the neutral one; the no-worker path has no such face and acts as "window".
     """
 
     precision: str = "auto"
@@ -109,6 +123,8 @@ class EngineOptions:
     seed: Optional[int] = None
     vision_stride: str = "auto"
     stride_backlog: int = 8
+    tail_max_frames: int = 4
+    neutral_anchor: str = "window"
     encode_batch: int = 4
     worker: bool = True
     track_iou: float = 0.3
@@ -116,13 +132,15 @@ class EngineOptions:
     prompt: str = "deployment"  # "deployment" (no speaker names) | "training" (speaker names, as the paper evaluates)
 
     def __post_init__(self) -> None:
+        if self.neutral_anchor not in ("window", "segment"):
+            raise ValueError(f"neutral_anchor {self.neutral_anchor!r} not in ('window', 'segment')")
         if self.frame_selection not in FRAME_SELECTIONS:
             raise ValueError(f"frame_selection {self.frame_selection!r} not in {FRAME_SELECTIONS}")
         if self.vision_stride not in ("auto", "off"):
             raise ValueError(f"vision_stride {self.vision_stride!r} not in ('auto', 'off')")
         if self.max_frames is not None and self.max_frames < 1:
             raise ValueError(f"max_frames must be >= 1, got {self.max_frames}")
-        if self.stride_backlog < 1 or self.encode_batch < 1:
+        if self.stride_backlog < 1 or self.encode_batch < 1 or self.tail_max_frames < 0:
             raise ValueError("stride_backlog and encode_batch must be >= 1")
         if self.prompt not in ("deployment", "training"):
             raise ValueError(f"prompt {self.prompt!r} not in ('deployment', 'training')")
@@ -176,8 +194,9 @@ class Engine:
                                    NeutralNormaliser(m.face))
         self._detector = detector
         self._max_frames = min(options.max_frames or m.face.max_frames, m.fusion.max_frames)
-        self._context = DialogueContext(options.context_turns if options.context_turns is not None
-                                        else m.text.context_turns)
+        context_turns = options.context_turns if options.context_turns is not None else m.text.context_turns
+        self._text_cfg = dataclasses.replace(m.text, context_turns=context_turns)
+        self._context = DialogueContext(context_turns)
         self._policy = (ExpressionPolicy.from_file(options.policy_table, options.seed)
                         if options.policy_table else ExpressionPolicy(seed=options.seed))
         self._neutral: dict[str, np.ndarray] = {}
@@ -188,6 +207,7 @@ class Engine:
         self._turn_lock = threading.Lock()  # serialises turns, reset, register_neutral
         self._no_turn = threading.Event()  # cleared while a turn (or registration) needs the cores
         self._no_turn.set()
+        self._stream_reset = threading.Event()  # a turn ended: restart the worker's speculation
         self._stop = threading.Event()
         self._next = 0  # next ring index for the worker
         self._turn_id = 0
@@ -248,6 +268,9 @@ class Engine:
                 continue
             refs, lost = self._ring.refs_since(self._next)
             with self._vision_lock:
+                if self._stream_reset.is_set():
+                    self._stream_reset.clear()
+                    self._vision.reset_stream()
                 if lost:
                     self._vision.counters.frames_dropped += lost
                 if not self._no_turn.is_set():
@@ -309,7 +332,12 @@ class Engine:
             turn_id = self._turn_id
             if turn.from_robot:
                 return self._robot_turn(turn, turn_id, t0)
-            return self._human_turn(turn, turn_id, start, end, person_id, t0)
+            try:
+                return self._human_turn(turn, turn_id, start, end, person_id, t0)
+            except TurnError:  # e.g. the training prompt needs a speaker name the turn lacks
+                with self._stats_lock:
+                    self._stats.turn_errors += 1
+                raise
 
     @staticmethod
     def _window(start: Optional[float], end: float, duration: Optional[float]) -> tuple[float, float]:
@@ -338,8 +366,7 @@ class Engine:
 
     def _robot_turn(self, turn: Turn, turn_id: int, t0: float) -> TurnResult:
         self._context.add(turn)
-        with self._vision_lock:
-            self._vision.reset_stream()
+        self._stream_reset.set()  # applied by the worker before its next frame: no waiting here
         with self._stats_lock:
             self._stats.turns += 1
             self._stats.robot_turns += 1
@@ -355,19 +382,28 @@ class Engine:
         neutral = self._neutral.get(person_id) if person_id is not None else None
         if person_id is not None and neutral is None:
             notes.append(f"person {person_id!r} has no registered neutral face: first face used")
-        timings.vision_wait_ms = self._pause_worker()
-        try:  # the worker stays paused for the whole turn: the turn path has the cores
-            t = time.perf_counter()
-            refs = self._ring.window(start, end)
-            tail_limit = (self.options.stride_backlog
-                          if self.options.worker and self.options.vision_stride == "auto" else None)
-            faces = self._vision.turn_faces(refs, self._max_frames, self.options.frame_selection,
-                                            neutral, person_id, tail_limit=tail_limit)
-            self._vision.reset_stream()
-            timings.vision_tail_ms = (time.perf_counter() - t) * 1e3
-            probs = self._text_and_fusion(turn, faces.embeddings, timings)
+        # The worker is told to stop first; the text path runs while it finishes its frame in
+        # flight, then the vision tail and the fusion run with the worker paused.
+        self._no_turn.clear()
+        try:
+            states, text_mask = self._text_states(turn, timings)
+            timings.vision_wait_ms = self._pause_worker()
+            try:
+                t = time.perf_counter()
+                refs = self._ring.window(start, end)
+                tail_limit = (self.options.tail_max_frames
+                              if self.options.worker and self.options.vision_stride == "auto" else None)
+                faces = self._vision.turn_faces(refs, self._max_frames, self.options.frame_selection,
+                                                neutral, person_id, tail_limit=tail_limit,
+                                                neutral_anchor=self.options.neutral_anchor)
+                self._stream_reset.clear()
+                self._vision.reset_stream()
+                timings.vision_tail_ms = (time.perf_counter() - t) * 1e3
+                probs = self._fuse(states, text_mask, faces.embeddings, timings)
+            finally:
+                self._vision_lock.release()
         finally:
-            self._resume_worker()
+            self._no_turn.set()
         notes.extend(faces.notes)
         if not refs:
             notes.append("no frames in the turn's time window: answered from text alone")
@@ -400,24 +436,27 @@ class Engine:
         log.debug("turn %d: %s (%d faces, %.1f ms)", turn_id, emotion, result.face_frames, timings.total_ms)
         return result
 
-    def _text_and_fusion(self, turn: Turn, face_embeddings: np.ndarray, timings: StageTimings) -> np.ndarray:
-        """Tokenise with the context, encode, fuse; returns (7,) float64 probabilities."""
+    def _text_states(self, turn: Turn, timings: StageTimings) -> tuple[np.ndarray, np.ndarray]:
+        """Tokenise with the context and run the text encoder: states (1, T, H), mask (1, T)."""
         m = self.manifest
         t = time.perf_counter()
         template = m.text.training_prompt if self.options.prompt == "training" else m.text.deployment_prompt
         ids = build_input_ids(self._tokenizer, self._context.turns, turn, template,
-                              m.text)[-self._text_tokens:]
+                              self._text_cfg)[-self._text_tokens:]
         pad_to = self._text_tokens if m.fusion.padding == "exact" else None
         ids2, mask2 = pad_batch([ids], pad_to, m.text.pad_id)
         timings.tokenize_ms = (time.perf_counter() - t) * 1e3
-
         t = time.perf_counter()
         states = self._text.encode(ids2, mask2)
         timings.text_encoder_ms = (time.perf_counter() - t) * 1e3
+        return states, mask2
 
+    def _fuse(self, states: np.ndarray, text_mask: np.ndarray, face_embeddings: np.ndarray,
+              timings: StageTimings) -> np.ndarray:
+        """Fusion + softmax: returns (7,) float64 probabilities in LABELS order."""
         t = time.perf_counter()
-        face_emb, face_mask = pad_faces(face_embeddings, m.fusion)
-        logits = self._fusion.logits(states, mask2, face_emb, face_mask)
+        face_emb, face_mask = pad_faces(face_embeddings, self.manifest.fusion)
+        logits = self._fusion.logits(states, text_mask, face_emb, face_mask)
         probs = softmax(logits)[0]
         timings.fusion_ms = (time.perf_counter() - t) * 1e3
         return probs
@@ -450,8 +489,7 @@ class Engine:
         """Start a new dialogue: forget the context (buffered frames are kept)."""
         with self._turn_lock:
             self._context.reset()
-            with self._vision_lock:
-                self._vision.reset_stream()
+            self._stream_reset.set()
         log.info("dialogue reset")
 
     def stats(self) -> EngineStats:

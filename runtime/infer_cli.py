@@ -33,6 +33,7 @@ class InferOptions:
     worker: bool = True
     seed: Optional[int] = 0
     detect_max_side: Optional[int] = 640
+    neutral_anchor: str = "window"
 
 
 def read_turns(path: Path) -> list[tuple[int, dict[str, Any]]]:
@@ -70,6 +71,8 @@ def run_infer(opts: InferOptions, out: TextIO = sys.stdout) -> int:
     raw = opts.frame_format == "bgr8"
     engine_opts = EngineOptions(precision=opts.precision, frame_selection=opts.frame_selection,
                                 worker=opts.worker, seed=opts.seed, detect_max_side=opts.detect_max_side,
+                                vision_stride="off",  # offline: every frame, whatever the host's speed
+                                neutral_anchor=opts.neutral_anchor,
                                 max_frame_bytes=max(width * height * 3, 1 << 20))
     frame_index = 0
     exhausted = False
@@ -108,7 +111,7 @@ def _run(args: argparse.Namespace) -> int:
     opts = InferOptions(bundle=args.bundle, video=args.video, turns=args.turns, precision=args.precision,
                         frame_format=args.frame_format, jpeg_quality=args.jpeg_quality,
                         frame_selection=args.frame_selection, worker=not args.no_worker, seed=args.seed,
-                        detect_max_side=args.detect_max_side or None)
+                        detect_max_side=args.detect_max_side or None, neutral_anchor=args.neutral_anchor)
     try:
         return run_infer(opts)
     except (ValueError, OSError) as exc:
@@ -134,4 +137,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--seed", type=int, default=0, help="expression variant choice")
     p.add_argument("--detect-max-side", type=int, default=640,
                    help="run MTCNN on frames shrunk to this longer side (0: full size); crops use full frames")
+    p.add_argument("--neutral-anchor", choices=["window", "segment"], default="window",
+                   help="window: the turn's first face is the neutral one (as in training); segment: the "
+                        "speaker's first face since the previous turn (faces encoded while streaming)")
     p.set_defaults(func=_run)

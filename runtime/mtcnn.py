@@ -12,24 +12,26 @@ constant comes from the manifest's :class:`~ugotme.runtime.manifest.DetectorConf
    regression; final NMS with intersection-over-minimum 0.7.
 Faces are returned largest box first (facenet's default ``select_largest=True`` order).
 
-Resizing: facenet resizes with ``interpolate(mode="area")`` (adaptive average pooling). The crops
-of stages 3 and 4 are computed *exactly* that way here, for all candidates at once from one
-integral image (``boxes.area_resize_windows``). The pyramid levels use ``cv2.resize(INTER_AREA)``
-by default (``pyramid_resize="cv2_area"``), which weights fractional pixels instead of pooling
-over whole-pixel windows: a few ms faster per frame on a 1280x720 frame, and P-Net maps differ
-from facenet's by small amounts that move final boxes by well under a pixel on real photos;
-``pyramid_resize="exact_area"`` reproduces facenet's pyramid to float rounding at a higher cost.
+Resizing: facenet resizes with ``interpolate(mode="area")`` (adaptive average pooling over
+whole-pixel windows). Both the pyramid levels and the 24x24 / 48x48 crops are computed exactly
+that way here, from one integral image per frame with index arithmetic (``boxes.py``), for all
+candidates at once (no Python loop over candidates). Measured on the astronaut photo and five
+composed scenes (15 faces): same faces, boxes and landmarks equal to facenet-pytorch's to float
+rounding (< 0.05 px), same scores. ``pyramid_resize="cv2_area"`` uses ``cv2.resize(INTER_AREA)``
+for the pyramid instead (fractional-pixel weights): same faces, but boxes move by up to ~5 px
+and it was not faster here, so it is only an option.
 
 Downscaled detection (``DetectorOptions.detect_max_side``): the frame is first shrunk with
 INTER_AREA so that its longer side is at most ``detect_max_side``, the cascade runs on that, and
 boxes and landmarks are mapped back to full-frame pixels (face crops are then taken from the full
-frame, so the face encoder still sees full-resolution pixels). Trade-off: the cascade's cost
-scales with the pixel count (1280x720 -> 640x360 is about 4x fewer P-Net pixels), but the
-smallest face found grows by the same factor: min_face_size (20 px) on the small image is
-20 * 1280 / 640 = 40 px in the full frame, which is also the active-speaker size threshold
-(FacePreprocess.min_size), so 640 loses no usable speaker faces on a 720p camera; boxes also get
-coarser (about +-1 px of the small image = +-2 px of the full frame). The measured figures are in
-the report of the issue that introduced this module (tests/test_mtcnn_runtime.py checks both).
+frame, so the face encoder still sees full-resolution pixels). Trade-off: cost falls with the
+pixel count, but the smallest face found grows by the same factor: min_face_size (20 px) on a
+640-wide copy of a 1280x720 frame is 40 px in the full frame, which is also the active-speaker
+size threshold (FacePreprocess.min_size), so 640 loses no usable speaker face on a 720p camera.
+Boxes get coarser: up to ~7 px (landmarks ~2.5 px) from the full-resolution boxes at 640.
+Measured (1 intra-op thread, median CPU time per 1280x720 frame, 3 faces): full 200 ms, 640
+75 ms, 480 64 ms, 320 37 ms; a 640x480 frame at full resolution 68 ms. ONNX Runtime takes about
+two thirds of it; pooling, crops and NMS the rest.
 """
 
 from __future__ import annotations

@@ -19,7 +19,9 @@ Who computes what (see ``engine.py`` for the threads):
   frame and (for embeddings) was encoded against the same neutral; everything else is computed
   in the tail. The worker's speculation therefore pays off fully when the utterance's first face
   is the first face the worker saw after the previous turn ended, and decode + detection (the
-  expensive part) are always streamed.
+  expensive part) are always streamed. With ``neutral_anchor="segment"`` the neutral face is that
+  first face seen since the previous turn (when it overlaps the sequence's first face), so every
+  speculative embedding is reusable and only the last frames are processed at the turn's end.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from typing import Hashable, Optional
 import numpy as np
 
 from .active_speaker import SpeakerTrack, TrackOptions
+from .boxes import iou_matrix
 from .errors import FrameDecodeError, UGotMeError
 from .face_encoder import FaceEncoder
 from .face_preprocess import FacePreprocessor, NeutralNormaliser
@@ -106,7 +109,9 @@ class VisionCache:
         self._one = np.zeros((1, 3, size, size), np.float32)
         # the worker's speculation
         self.stream_track = SpeakerTrack(track_options)
-        self._anchor: Optional[tuple[int, int]] = None
+        self._anchor: Optional[tuple[int, int]] = None  # (ring index, face index)
+        self._anchor_ts = 0.0
+        self._anchor_box: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         self._anchor_face = np.zeros((3, size, size), np.float32)
         self._pending: list[int] = []  # slots with a speculative crop still to encode
 
@@ -146,22 +151,25 @@ class VisionCache:
         self._crops[slot] = crop if order == self.pre.config.channel_order else crop[:, :, ::-1]
         return True
 
-    def process(self, ref: FrameRef, speculative: bool) -> int:
-        """Decode + detect one frame into its slot; with ``speculative`` also advance the running
-        track and crop its face for the worker's encoding. Returns the slot's status."""
+    def process(self, ref: FrameRef, speculative: bool,
+                track: Optional[SpeakerTrack] = None) -> tuple[int, Optional[int]]:
+        """Decode + detect one frame into its slot and crop the face that ``track`` picks (the
+        worker's running track with ``speculative``, whose crop is then queued for speculative
+        encoding). Returns (status, picked face index or None)."""
         if not self.ring.is_current(ref):
             self.counters.frames_dropped += 1
-            return DROPPED
+            return DROPPED, None
         frame = self._decode(ref)
         if frame is None:
-            return DECODE_ERROR
+            return DECODE_ERROR, None
         faces = self.detector.detect(frame.image, frame.channel_order)
         s = ref.slot
-        pick = self.stream_track.update(faces, frame.width) if speculative else None
+        tracker = self.stream_track if speculative else track
+        pick = tracker.update(faces, frame.width) if tracker is not None else None
         cropped = pick is not None and self._crop_into(s, frame.image, frame.channel_order, faces[pick])
         if not self.ring.is_current(ref):  # overwritten while we read it: discard everything
             self.counters.frames_dropped += 1
-            return DROPPED
+            return DROPPED, None
         self._index[s], self._status[s], self._width[s] = ref.index, OK, frame.width
         self._faces[s] = faces
         self._crop_face[s] = pick if cropped else -1
@@ -169,13 +177,14 @@ class VisionCache:
         self.counters.frames_decoded += 1
         if any(f.score >= self.track_options.min_confidence for f in faces):
             self.counters.faces_found += 1
-        if cropped:
+        if cropped and speculative:
             if self._anchor is None:
                 self._anchor = (ref.index, int(pick))
+                self._anchor_ts, self._anchor_box = ref.timestamp, tuple(faces[pick].box)
                 self.pre.preprocess(self._crops[s], (0, 0, self.pre.size, self.pre.size),
                                     self.pre.config.channel_order, out=self._anchor_face)
             self._pending.append(s)
-        return OK
+        return OK, pick
 
     def _recrop(self, ref: FrameRef, k: int) -> bool:
         frame = self._decode(ref)
@@ -213,10 +222,10 @@ class VisionCache:
         if not self._pending or self._anchor is None:
             return 0
         take = self._pending[:max_batch or len(self._pending)]
-        del self._pending[:len(take)]
         slots = [s for s in take if self._crop_face[s] >= 0]
         keys = [self._key(self._anchor, int(self._crop_face[s])) for s in slots]
         self._encode_slots(slots, keys, self._anchor_face)
+        del self._pending[:len(take)]  # only now: wait_idle() watches pending
         return len(slots)
 
     @property
@@ -230,13 +239,30 @@ class VisionCache:
         self._pending.clear()
 
     # --- per turn -----------------------------------------------------------------------
+    def _segment_anchor_fits(self, first: tuple[FrameRef, int]) -> bool:
+        if self._anchor is None:
+            return False
+        ref, k = first
+        if self._anchor == (ref.index, k):
+            return True
+        if self._anchor_ts > ref.timestamp:
+            return False
+        box = self._faces[ref.slot][k].box
+        iou = iou_matrix(np.array([self._anchor_box]), np.array([box]))[0, 0]
+        return bool(iou >= self.track_options.iou_threshold)
+
     def turn_faces(self, refs: list[FrameRef], max_frames: int, selection: str,
                    neutral: Optional[np.ndarray], neutral_id: Optional[str],
-                   tail_limit: Optional[int] = None) -> TurnFaces:
+                   tail_limit: Optional[int] = None, neutral_anchor: str = "window") -> TurnFaces:
         """Face embeddings for the frames ``refs`` (one turn's window, sorted by timestamp).
 
         neutral: a registered neutral face (3, S, S) float32 of the known person (neutral_id), or
         None: the first face of the window's sequence.
+        neutral_anchor: "window": the neutral is the first face of the window's sequence (as in
+        training). "segment": the worker's anchor, the first face of its running track since the
+        previous turn ended, when it precedes the window and overlaps the sequence's first face
+        (IoU >= the track threshold), so the worker's speculative embeddings are all reusable;
+        otherwise as "window". Without a worker there is no anchor and "segment" acts as "window".
         tail_limit: at most this many not-yet-processed frames are processed now (spread
         uniformly; the others are marked strided), bounding the turn's latency when the worker
         has fallen behind. None: all of them.
@@ -250,18 +276,25 @@ class VisionCache:
                     self.mark_strided(ref)
             notes.append(f"{len(todo) - len(keep)} frames the worker had not reached were skipped")
             todo = [ref for i, ref in enumerate(todo) if i in keep]
-        for ref in todo:
-            self.process(ref, speculative=False)
         tail = len(todo)
+        todo_index = {ref.index for ref in todo}
+        # The window track, in timestamp order; unprocessed frames are detected and cropped here
+        # in the same pass (one decode each).
         track = SpeakerTrack(self.track_options)
         seq: list[tuple[FrameRef, int]] = []
         bad = 0
         for ref in refs:
             s = ref.slot
-            if not self.has(ref) or self._status[s] != OK:
+            if ref.index in todo_index:
+                status, k = self.process(ref, speculative=False, track=track)
+                if status != OK:
+                    bad += 1
+                    continue
+            elif not self.has(ref) or self._status[s] != OK:
                 bad += 1
                 continue
-            k = track.update(self._faces[s], int(self._width[s]))
+            else:
+                k = track.update(self._faces[s], int(self._width[s]))
             if k is not None:
                 seq.append((ref, int(k)))
         if track.switches:
@@ -280,6 +313,9 @@ class VisionCache:
         if neutral is not None:
             neutral_key: Hashable = ("person", neutral_id)
             neutral_face = neutral
+        elif neutral_anchor == "segment" and self._segment_anchor_fits(usable[0]):
+            neutral_key, neutral_face = self._anchor, self._anchor_face
+            notes.append("neutral face: the speaker's first face since the previous turn (segment)")
         else:
             first, k0 = usable[0]
             neutral_key = (first.index, k0)

@@ -143,8 +143,12 @@ def _print_turn(o: TurnOutcome, out: TextIO) -> None:
         p = r.probabilities.get(r.emotion or "", 0.0)
         faces = f"{r.face_frames} face frames of {r.frames_in_window}" if r.used_faces else "no face: text only"
         anim = (r.expression or "-").rsplit("/", 1)[-1]
+        tm = r.timings
+        vision = tm.get("vision_wait_ms", 0.0) + tm.get("vision_tail_ms", 0.0)
         out.write(f"[{t.at:5.1f} s] human: {t.text!r}\n          -> {r.emotion} (p={p:.2f}), play {anim}; "
-                  f"{faces}; server {r.timings.get('server_ms', 0.0):.0f} ms, round trip {o.round_trip_ms:.0f} ms\n")
+                  f"{faces}; server {tm.get('server_ms', 0.0):.0f} ms (vision {vision:.0f}, text "
+                  f"{tm.get('text_encoder_ms', 0.0):.0f}, fusion {tm.get('fusion_ms', 0.0):.0f}), "
+                  f"round trip {o.round_trip_ms:.0f} ms\n")
     else:
         anim = o.compat.animation if o.compat else "?"
         out.write(f"[{t.at:5.1f} s] human: {t.text!r}\n          -> play {anim}; "

@@ -59,6 +59,15 @@ class NativeHandler:
             self._stats.error(exc.code)
             log.info("malformed request (%s): %s", exc.code, exc.detail)
             return envelope + P.Error(exc.code, exc.detail, exc.request_id).to_frames()
+        try:
+            return self._dispatch(msg, envelope, received)
+        except Exception as exc:  # noqa: BLE001 - e.g. engine.stats() failing: answer, keep serving
+            log.exception("request %s failed", msg.TYPE)
+            self._stats.error(P.ERR_INTERNAL)
+            return envelope + P.Error(P.ERR_INTERNAL, f"{type(exc).__name__}: {exc}",
+                                      getattr(msg, "id", None)).to_frames()
+
+    def _dispatch(self, msg: P.Message, envelope: list[bytes], received: float) -> Optional[list[bytes]]:
         if isinstance(msg, P.Describe):
             return envelope + self._info(msg.id).to_frames()
         if isinstance(msg, P.StatsRequest):

@@ -27,9 +27,11 @@ PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 8 * 1024 * 1024  # one message, all parts (a 1280x720 bgr8 frame is 2.7 MiB)
 MAX_HEADER_BYTES = 64 * 1024
 MAX_TEXT_CHARS = 4096  # one utterance
-# libzmq's own per-part limit (zmq.MAXMSGSIZE): larger parts make libzmq drop the connection
-# before we see them, so it sits above MAX_MESSAGE_BYTES, which we check and answer ourselves.
-ZMQ_MAXMSGSIZE = 4 * MAX_MESSAGE_BYTES
+# libzmq's own per-part limit (zmq.MAXMSGSIZE), as a multiple of the message limit: larger parts
+# make libzmq drop the connection before we see them, so it sits above the limit we check and
+# answer ourselves (`oversized`).
+ZMQ_MAXMSGSIZE_FACTOR = 4
+ZMQ_MAXMSGSIZE = ZMQ_MAXMSGSIZE_FACTOR * MAX_MESSAGE_BYTES
 
 ERR_BAD_PARTS = "bad_parts"  # wrong number of multipart parts
 ERR_OVERSIZED = "oversized"  # message or header over the limits
@@ -288,6 +290,11 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not allowed")
 
 
+def _readable_id(head: dict[str, Any]) -> Optional[int]:
+    rid = head.get("id")
+    return rid if type(rid) is int else None
+
+
 def parse_header(part: Any) -> dict[str, Any]:
     """Header bytes -> dict with valid ``type`` and ``v``; raises MessageError."""
     size = _nbytes(part)
@@ -299,11 +306,11 @@ def parse_header(part: Any) -> dict[str, Any]:
         raise MessageError(ERR_BAD_ENCODING, f"header is not UTF-8: {exc}") from exc
     try:
         head = json.loads(text, parse_constant=_reject_constant)
-    except ValueError as exc:
-        raise MessageError(ERR_BAD_JSON, f"header is not JSON: {exc}") from exc
+    except (ValueError, RecursionError) as exc:  # RecursionError: absurdly nested JSON
+        raise MessageError(ERR_BAD_JSON, f"header is not JSON: {type(exc).__name__}: {exc}") from exc
     if not isinstance(head, dict):
         raise MessageError(ERR_BAD_JSON, f"header must be a JSON object, got {type(head).__name__}")
-    rid = head.get("id") if isinstance(head.get("id"), int) else None
+    rid = _readable_id(head)
     version = head.get("v")
     if type(version) is not int:
         raise MessageError(ERR_BAD_VERSION, f"header field 'v' must be an integer, got {version!r}", rid)
@@ -326,7 +333,7 @@ def decode(parts: Sequence[Any], max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
         raise MessageError(ERR_OVERSIZED, f"message of {total} bytes > {max_bytes}")
     head = parse_header(parts[0])
     cls = MESSAGE_TYPES[head["type"]]
-    rid = head.get("id") if isinstance(head.get("id"), int) else None
+    rid = _readable_id(head)
     want = 2 if cls.PAYLOAD else 1
     if len(parts) != want:
         raise MessageError(ERR_BAD_PARTS, f"{cls.TYPE!r} has {want} part(s), got {len(parts)}", rid)
@@ -403,7 +410,8 @@ def split_envelope(parts: Sequence[Any]) -> tuple[list[Any], list[Any]]:
 
 
 __all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE_BYTES", "MAX_HEADER_BYTES", "MAX_TEXT_CHARS",
-           "ZMQ_MAXMSGSIZE", "ERROR_CODES", "MessageError", "Message", "Frame", "Describe", "Info",
-           "Turn", "TurnReply", "Reset", "ResetDone", "StatsRequest", "Stats", "Error",
-           "MESSAGE_TYPES", "REQUEST_TYPES", "decode", "parse_header", "split_envelope"] + [
-           n for n in dir() if n.startswith("ERR_")]
+           "ZMQ_MAXMSGSIZE", "ZMQ_MAXMSGSIZE_FACTOR", "ERROR_CODES", "ERR_BAD_PARTS", "ERR_OVERSIZED",
+           "ERR_BAD_ENCODING", "ERR_BAD_JSON", "ERR_BAD_VERSION", "ERR_UNKNOWN_TYPE", "ERR_BAD_FIELD",
+           "ERR_BAD_FRAME", "ERR_BAD_TURN", "ERR_INTERNAL", "MessageError", "Message", "Frame",
+           "Describe", "Info", "Turn", "TurnReply", "Reset", "ResetDone", "StatsRequest", "Stats",
+           "Error", "MESSAGE_TYPES", "REQUEST_TYPES", "decode", "parse_header", "split_envelope"]

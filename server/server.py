@@ -95,6 +95,7 @@ class Server:
         self._threads: list[threading.Thread] = []
         self._worker: Optional[TurnWorker] = None
         self._started = False
+        self._used = False
 
     @property
     def mode(self) -> str:
@@ -102,6 +103,9 @@ class Server:
 
     # --- lifecycle --------------------------------------------------------------------------
     def start(self) -> "Server":
+        if self._used:
+            raise RuntimeError("server already started (a Server starts once; make a new one)")
+        self._used = True
         opts = self.options
         if self.mode == MODE_NATIVE:
             self._curve = ServerCurve.from_dir(opts.curve_dir) if opts.curve_dir else None
@@ -150,7 +154,9 @@ class Server:
         router = ctx.socket(zmq.ROUTER)
         for sock in (frames, router):
             sock.linger = 0
-            sock.setsockopt(zmq.MAXMSGSIZE, P.ZMQ_MAXMSGSIZE)
+            # libzmq's hard per-part limit: beyond it the connection is dropped before we see
+            # the message. Below it, our own check answers `oversized`.
+            sock.setsockopt(zmq.MAXMSGSIZE, P.ZMQ_MAXMSGSIZE_FACTOR * opts.max_message_bytes)
         router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a reply to a vanished peer is an error, not silence
         if self.mode == MODE_NATIVE:
             frames.rcvhwm = opts.frame_hwm
@@ -250,12 +256,16 @@ class Server:
         poller = zmq.Poller()
         poller.register(router, zmq.POLLIN)
         poller.register(replies, zmq.POLLIN)
+        reading = True
         try:
             while not self._router_stop.is_set():
+                if reading and self._stopping.is_set():
+                    poller.unregister(router)  # stopping: no new requests, only the last replies
+                    reading = False
                 events = dict(poller.poll(self.options.poll_ms))
                 if replies in events:
                     self._forward(replies, router)
-                if router in events and not self._stopping.is_set():
+                if reading and router in events:
                     for _ in range(_DRAIN):
                         try:
                             parts = router.recv_multipart(zmq.NOBLOCK)

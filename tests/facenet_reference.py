@@ -4,7 +4,8 @@ facenet-pytorch cannot be imported here (its ``__init__`` needs torchvision, whi
 installed beside our torch). ``detect_face.py`` itself only needs ``torchvision.ops.boxes.
 batched_nms`` for detection and ``torchvision.transforms.functional`` for ``extract_face`` (unused
 here), so we load that one file by path with a tiny stub ``torchvision`` placed in ``sys.modules``
-while it is imported, then take the stub out again.
+while it is imported, then take the stub out again (and a stub ``PIL`` if Pillow is missing;
+detection never touches it).
 
 The stub's ``batched_nms`` follows torchvision's definition: per-group greedy NMS over boxes
 sorted by descending score (stable), IoU without the +1 pixel convention, suppress IoU > threshold.
@@ -66,8 +67,13 @@ def _stub_torchvision() -> dict[str, types.ModuleType]:
     functional = types.ModuleType("torchvision.transforms.functional")
     tv.ops, ops.boxes = ops, ops_boxes  # type: ignore[attr-defined]
     tv.transforms, transforms.functional = transforms, functional  # type: ignore[attr-defined]
-    return {"torchvision": tv, "torchvision.ops": ops, "torchvision.ops.boxes": ops_boxes,
-            "torchvision.transforms": transforms, "torchvision.transforms.functional": functional}
+    stubs = {"torchvision": tv, "torchvision.ops": ops, "torchvision.ops.boxes": ops_boxes,
+             "torchvision.transforms": transforms, "torchvision.transforms.functional": functional}
+    if importlib.util.find_spec("PIL") is None:  # Pillow normally comes with scikit-image
+        pil = types.ModuleType("PIL")
+        pil.Image = types.ModuleType("PIL.Image")  # type: ignore[attr-defined]
+        stubs |= {"PIL": pil, "PIL.Image": pil.Image}  # type: ignore[attr-defined]
+    return stubs
 
 
 def load_detect_face_module() -> types.ModuleType:

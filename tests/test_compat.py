@@ -191,3 +191,53 @@ def test_compat_with_the_real_engine_on_a_stub_bundle(tmp_path, robot: CompatRob
             assert robot.reset().ok
         finally:
             srv.stop()
+
+
+def test_server_restarted_while_the_robot_publishes(robot: CompatRobot, jpeg: bytes) -> None:
+    first = FakeEngine()
+    srv = start_server(first, robot)
+    try:
+        stream(robot, first, jpeg, 5)
+        assert robot.send_turn("happy", time.time(), 1.0).ok
+    finally:
+        srv.stop()
+    for _ in range(5):
+        robot.send_frame(jpeg)  # nobody listening: PUB drops them
+    second = FakeEngine()
+    srv = start_server(second, robot)
+    try:
+        stream(robot, second, jpeg, 5)
+        assert robot.send_turn("so sad", time.time(), 1.0).animation == animation_for("sadness")
+    finally:
+        srv.stop()
+
+
+def test_robot_cli_as_a_humanoidvle_robot(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+    import socket
+
+    from ugotme.cli import main
+
+    ports = []
+    for _ in range(2):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    script = tmp_path / "turns.jsonl"
+    script.write_text("\n".join(json.dumps(t) for t in [
+        {"at": 0.5, "text": "Hello!", "robot": True},
+        {"at": 1.0, "text": "that is gross", "duration": 0.5},
+        {"at": 1.2, "reset": True}]) + "\n")
+    engine = FakeEngine()
+    srv = Server(engine, ServerOptions(compat="humanoidvle", robot_frame_port=ports[0],
+                                       robot_turn_port=ports[1], poll_ms=20)).start()
+    try:
+        code = main(["robot", "--compat-robot", "--frame-port", str(ports[0]), "--turn-port", str(ports[1]),
+                     "--source", "scene", "--width", "320", "--height", "180", "--turns", str(script),
+                     "--timeout", "5"])
+    finally:
+        srv.stop()
+    assert code == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert [(r["code"], r["expression"]) for r in rows] == [("1", ""), ("1", animation_for("disgust")), ("1", "")]
+    assert engine.stats().frames_decoded > 0

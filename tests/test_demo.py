@@ -60,3 +60,37 @@ def test_demo_with_the_real_default_bundle(request: pytest.FixtureRequest) -> No
     assert run_demo(DemoOptions(bundle=Path(bundle)), out) == 0
     text = out.getvalue()
     _check_output(text, untrained="untrained components" in text)
+
+
+@pytest.mark.timeout(300)
+def test_demo_through_the_real_engine_on_a_stub_bundle(tmp_path: Path) -> None:
+    """The real Engine (torch-free) behind the demo, on the stub bundle: every turn answered."""
+    pytest.importorskip("onnx")  # only to write the stub bundle
+    from stubs.make_stub_bundle import make_stub_bundle
+
+    bundle = make_stub_bundle(tmp_path / "stub")
+    out = io.StringIO()
+    assert run_demo(DemoOptions(bundle=bundle, width=640, height=360, fps=10, pace=0.5), out) == 0
+    _check_output(out.getvalue(), untrained=True)
+
+
+def test_missing_bundle_is_built_with_the_default_export(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    import ugotme.export.bundle_writer as bw
+    from ugotme.server.demo import ensure_bundle
+
+    calls = []
+
+    def fake_build(opts: bw.ExportOptions) -> None:
+        calls.append(opts)
+        Path(opts.out).mkdir(parents=True)
+        (Path(opts.out) / "manifest.json").write_text("{}")
+
+    monkeypatch.setattr(bw, "build_bundle", fake_build)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    out = io.StringIO()
+    path = ensure_bundle(None, out)
+    assert path == tmp_path / "ugotme" / "default-bundle"
+    assert len(calls) == 1 and calls[0].default and Path(calls[0].out) == path
+    assert "Building the default bundle" in out.getvalue()
+    assert ensure_bundle(None, io.StringIO()) == path and len(calls) == 1  # built once, then reused

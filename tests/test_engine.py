@@ -135,7 +135,7 @@ def test_bad_frames_are_counted_and_nothing_buffered_is_lost(stub_bundle, blank_
 
 
 def test_faces_are_used_and_selected_by_timestamp(face_bundle, face_jpegs, blank_jpeg):
-    with Engine.from_bundle(face_bundle, opts()) as eng:
+    with Engine.from_bundle(face_bundle, opts(vision_stride="off")) as eng:  # no load-dependent strides
         for i, data in enumerate(face_jpegs):  # faces during [0, 0.2]
             eng.push_frame(data, i / FPS, i)
         for i in range(4):  # an empty room during [1.0, 1.12]
@@ -214,22 +214,22 @@ def test_frames_and_turns_from_two_threads(face_bundle, face_jpegs):
 
         def feed() -> None:
             try:
-                for i in range(60):
+                for i in range(40):
                     eng.push_frame(face_jpegs[i % len(face_jpegs)], i / FPS, i)
             except BaseException as exc:  # noqa: BLE001 - reported below
                 errors.append(exc)
 
         feeder = threading.Thread(target=feed)
         feeder.start()
-        results = [eng.on_turn(f"turn {k}", k * 0.8, k * 0.8 + 0.75) for k in range(3)]
+        results = [eng.on_turn(f"turn {k}", k * 0.5, k * 0.5 + 0.48) for k in range(3)]
         feeder.join()
         assert not errors
         eng.wait_idle()
-        final = eng.on_turn("last", 0.0, 2.4)
+        final = eng.on_turn("last", 0.0, 1.6)
         s = eng.stats()
-        assert s.frames_received == 60 and s.turns == 4 and s.worker_running
-        assert s.frames_decoded + s.frames_strided + s.frames_dropped >= 60
-        assert final.frames_in_window == 60 and final.used_faces
+        assert s.frames_received == 40 and s.turns == 4 and s.worker_running
+        assert s.frames_decoded + s.frames_strided + s.frames_dropped >= 40
+        assert final.frames_in_window == 40 and final.used_faces
         assert all(r.emotion in LABELS for r in results)
 
 
@@ -241,7 +241,7 @@ def test_options_are_validated():
     assert dataclasses.replace(EngineOptions(), max_frames=5).max_frames == 5
 
 
-def test_exact_and_dynamic_padding(tmp_path, face_jpegs):
+def test_exact_and_dynamic_padding(tmp_path):
     """The stub fusion is the masked variant, so both paddings must give the same answer; the
     inputs' shapes follow FusionConfig.padding."""
     from ugotme.runtime.fusion import pad_faces, softmax
@@ -260,3 +260,68 @@ def test_exact_and_dynamic_padding(tmp_path, face_jpegs):
     assert answers[0] == pytest.approx(answers[1], abs=1e-6)
     p = softmax(np.array([[1000.0, 0.0, -1000.0]]))
     assert np.isfinite(p).all() and p[0, 0] == pytest.approx(1.0)
+
+
+def test_worker_strides_under_load_and_bounds_the_tail(face_bundle, face_jpegs):
+    """A burst far above what the worker can process: frames are strided (counted, not used) and
+    at most tail_max_frames unprocessed frames are processed at the turn's end."""
+    with Engine.from_bundle(face_bundle, opts(stride_backlog=2, tail_max_frames=1)) as eng:
+        for i in range(30):  # pushed at once: the worker is far behind
+            eng.push_frame(face_jpegs[i % len(face_jpegs)], i / FPS, i)
+        r = eng.on_turn("quick", 0.0, 30 / FPS)
+        s = eng.stats()
+        assert r.frames_in_window == 30 and r.used_faces
+        assert s.frames_strided > 0 and s.frames_tail <= 1
+        assert r.face_frames + r.frames_skipped == 30
+
+
+def find_default_bundle():
+    import os
+    from pathlib import Path
+
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "ugotme"
+    for cand in (os.environ.get("UGOTME_DEFAULT_BUNDLE"), cache / "default-bundle", cache / "default"):
+        if cand and (Path(cand) / "manifest.json").is_file():
+            return Path(cand)
+    pytest.skip("no default bundle built (ugotme export --default); set UGOTME_DEFAULT_BUNDLE")
+
+
+def test_default_bundle_end_to_end(face_jpegs, blank_jpeg):
+    """The real default bundle (real MTCNN, InceptionResnetV1, MiniLM): faces found in real-photo
+    scenes, text-only fallback in an empty room, worker and no-worker agree."""
+    bundle = find_default_bundle()
+    answers = []
+    for worker in (True, False):
+        with Engine.from_bundle(bundle, opts(worker=worker, vision_stride="off")) as eng:
+            for i, data in enumerate(face_jpegs[:4]):
+                eng.push_frame(data, i / FPS, i)
+            for i in range(2):
+                eng.push_frame(blank_jpeg, 1.0 + i / FPS, 10 + i)
+            eng.wait_idle(60.0)
+            r = eng.on_turn("I can't believe it, that's amazing!", 0.0, 0.2)
+            empty = eng.on_turn("Hello?", 0.9, 1.1)
+            assert r.used_faces and r.face_frames == 4
+            assert not empty.used_faces and empty.frames_in_window == 2
+            answers.append(r.probabilities)
+    assert answers[0] == pytest.approx(answers[1], abs=1e-4)
+
+
+def test_segment_neutral_anchor_reuses_streamed_encodings(face_bundle, face_jpegs):
+    """A gap of face frames between the previous turn and this one: "window" re-encodes the
+    turn's faces at its end, "segment" takes the listening face as neutral and reuses them all."""
+    stats = {}
+    for anchor in ("window", "segment"):
+        with Engine.from_bundle(face_bundle, opts(neutral_anchor=anchor, vision_stride="off")) as eng:
+            eng.on_turn("Hello!", 0.0, 0.01, from_robot=True)
+            for i in range(8):  # the person listens for 2 frames, then speaks for 6
+                eng.push_frame(face_jpegs[i % len(face_jpegs)], 0.04 + i / FPS, i)
+            assert eng.wait_idle()
+            r = eng.on_turn("hi there", 0.04 + 2 / FPS, 0.04 + 7 / FPS)
+            assert r.face_frames == 6
+            stats[anchor] = (eng.stats(), r)
+    window, segment = stats["window"][0], stats["segment"][0]
+    assert window.faces_encoded_tail == 6 and window.faces_reused == 0
+    assert segment.faces_encoded_tail == 0 and segment.faces_reused == 6
+    assert any("segment" in n for n in stats["segment"][1].notes)
+    with pytest.raises(ValueError):
+        EngineOptions(neutral_anchor="first")

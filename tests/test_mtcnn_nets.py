@@ -15,8 +15,7 @@ if importlib.util.find_spec("facenet_pytorch") is None:
 from facenet_reference import FacenetReference, composed_scene, load_facenet_nets  # noqa: E402
 
 from ugotme.export import mtcnn_nets  # noqa: E402
-from ugotme.export.mtcnn_nets import (ONet, PNet, RNet, WeightsNotFoundError,  # noqa: E402
-                                      load_mtcnn_nets, mtcnn_weights_dir)
+from ugotme.export.mtcnn_nets import WeightsNotFoundError, load_mtcnn_nets, mtcnn_weights_dir  # noqa: E402
 from ugotme.export.mtcnn_torch import ImageFormatError, TorchMTCNN, nms  # noqa: E402
 from ugotme.runtime.manifest import DetectorConfig  # noqa: E402
 

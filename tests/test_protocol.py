@@ -82,6 +82,7 @@ def _head(**fields: object) -> bytes:
     ([b"{not json"], P.ERR_BAD_JSON),
     ([b"[1, 2]"], P.ERR_BAD_JSON),
     ([b'{"type":"reset","v":1,"id":NaN}'], P.ERR_BAD_JSON),
+    ([b"[" * 30000 + b"]" * 30000], P.ERR_BAD_JSON),  # nesting deep enough to exhaust recursion
     ([_head(type="reset", id=1)], P.ERR_BAD_VERSION),
     ([_head(type="reset", v=99, id=1)], P.ERR_BAD_VERSION),
     ([_head(type="teleport", v=1)], P.ERR_UNKNOWN_TYPE),

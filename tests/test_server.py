@@ -144,7 +144,7 @@ def test_pipelined_turns_and_reset_are_answered_in_order(server: Server, engine:
     ctx = zmq.Context()
     sock = _dealer(server, ctx)
     try:
-        msgs: list[P.Message] = [P.Turn(id=i, text=f"sad story {i}", end=float(i)) for i in range(1, 6)]
+        msgs: list[P.Message] = [P.Turn(id=i, text=f"sad story {i}", end=float(i), duration=1.0) for i in range(1, 6)]
         msgs.insert(3, P.Reset(id=100))
         for m in msgs:
             sock.send_multipart(m.to_frames())
@@ -167,7 +167,7 @@ def test_frames_keep_flowing_during_inference(server: Server, engine: FakeEngine
     sock = _dealer(server, ctx)
     lk = link_to(server)
     try:
-        sock.send_multipart(P.Turn(id=1, text="wow", end=1.0).to_frames())
+        sock.send_multipart(P.Turn(id=1, text="wow", end=1.0, duration=1.0).to_frames())
         time.sleep(0.2)  # the worker is now inside on_turn
         before = engine.stats().frames_received
         send_frames(lk, jpeg, 10, 2000.0)
@@ -204,7 +204,7 @@ def test_malformed_requests_get_error_replies_and_serving_goes_on(server: Server
             reply = _recv(sock)
             assert isinstance(reply, P.Error), parts
             assert reply.code == code, (parts, reply)
-        sock.send_multipart(P.Turn(id=42, text="how are you?", end=1.0).to_frames())
+        sock.send_multipart(P.Turn(id=42, text="how are you?", end=1.0, duration=1.0).to_frames())
         reply = _recv(sock)
         assert isinstance(reply, P.TurnReply) and reply.id == 42
         sock.send_multipart(P.StatsRequest(id=43).to_frames())
@@ -271,12 +271,12 @@ def test_sequence_gaps_are_counted_as_dropped(link: NativeLink, jpeg: bytes) -> 
 
 def test_client_disconnects_and_comes_back(server: Server, jpeg: bytes) -> None:
     first = link_to(server)
-    assert first.turn("happy", end=1.0).emotion == "joy"
+    assert first.turn("happy", end=1.0, duration=1.0).emotion == "joy"
     first.close()
     second = link_to(server)
     try:
         send_frames(second, jpeg, 5, 10.0)
-        assert second.turn("angry now", end=11.0).emotion == "anger"
+        assert second.turn("angry now", end=11.0, duration=1.0).emotion == "anger"
         assert wait_for(lambda: second.stats().frames_received == 5)
     finally:
         second.close()
@@ -302,7 +302,7 @@ def test_server_restarted_while_the_robot_streams(jpeg: bytes) -> None:
                              StreamOptions(fps=50)).start()
     try:
         assert wait_for(lambda: engine1.stats().frames_received >= 10)
-        assert lk.turn("happy", end=time.time()).emotion == "joy"
+        assert lk.turn("happy", end=time.time(), duration=1.0).emotion == "joy"
         srv.stop()
         time.sleep(0.3)  # the robot keeps streaming into the void (frames dropped, counted)
         engine2 = FakeEngine()
@@ -353,7 +353,7 @@ def test_curve_accepts_known_clients_and_rejects_others(keys: Path, jpeg: bytes)
         info = good.describe()
         assert info.secure
         send_frames(good, jpeg, 3, 1.0)
-        assert good.turn("happy", end=2.0).emotion == "joy"
+        assert good.turn("happy", end=2.0, duration=1.0).emotion == "joy"
         with pytest.raises(RequestTimeout):
             bad.describe(timeout_s=1.0)
         with pytest.raises(RequestTimeout):
@@ -405,9 +405,9 @@ def test_sigterm_stops_the_server_gracefully(engine: FakeEngine) -> None:
 
 def test_error_reply_raises_request_error(link: NativeLink) -> None:
     with pytest.raises(RequestError) as info:
-        link.turn("", end=1.0)
+        link.turn("", end=1.0, duration=1.0)
     assert info.value.code == P.ERR_BAD_TURN
-    assert link.turn("still serving, happy", end=2.0).emotion == "joy"
+    assert link.turn("still serving, happy", end=2.0, duration=1.0).emotion == "joy"
 
 
 def test_serves_the_real_engine_on_a_stub_bundle(tmp_path: Path, jpeg: bytes) -> None:
@@ -442,3 +442,53 @@ def test_serves_the_real_engine_on_a_stub_bundle(tmp_path: Path, jpeg: bytes) ->
         finally:
             lk.close()
             srv.stop()
+
+
+def test_a_part_over_the_zmq_limit_drops_only_that_connection(server: Server) -> None:
+    """Parts beyond MAXMSGSIZE (4x the message limit) are refused by libzmq itself: the connection
+    is dropped without a reply, the DEALER reconnects by itself, and serving goes on."""
+    ctx = zmq.Context()
+    sock = _dealer(server, ctx)
+    try:
+        sock.send_multipart([b"x" * (P.ZMQ_MAXMSGSIZE_FACTOR * server.options.max_message_bytes + 1)])
+        assert not sock.poll(500, zmq.POLLIN)
+        deadline = time.monotonic() + 10
+        reply = None
+        while reply is None and time.monotonic() < deadline:
+            sock.send_multipart(P.Describe(id=77).to_frames())
+            if sock.poll(500, zmq.POLLIN):
+                reply = P.decode(sock.recv_multipart())
+        assert isinstance(reply, P.Info) and reply.id == 77
+    finally:
+        sock.close()
+        ctx.term()
+
+
+class BrokenEngine(FakeEngine):
+    """Fails in ways the engine should not: the server must answer and keep serving."""
+
+    def stats(self):  # noqa: ANN201
+        raise RuntimeError("stats exploded")
+
+    def on_turn(self, text, start, end, **kw):  # noqa: ANN001, ANN201
+        if "explode" in text:
+            raise RuntimeError("inference exploded")
+        return super().on_turn(text, start, end, **kw)
+
+
+def test_engine_failures_become_internal_errors() -> None:
+    with Server(BrokenEngine(), ServerOptions(frame_port=0, turn_port=0, poll_ms=20)) as srv:
+        lk = link_to(srv)
+        try:
+            with pytest.raises(RequestError) as info:
+                lk.stats()
+            assert info.value.code == P.ERR_INTERNAL
+            with pytest.raises(RequestError) as info:
+                lk.turn("please explode", end=1.0, duration=1.0)
+            assert info.value.code == P.ERR_INTERNAL and "inference exploded" in str(info.value)
+            assert lk.turn("happy again", end=2.0, duration=1.0).emotion == "joy"
+            assert srv.stats.errors[P.ERR_INTERNAL] == 2
+        finally:
+            lk.close()
+    with pytest.raises(RuntimeError, match="already started"):
+        srv.start()

@@ -78,7 +78,7 @@ def test_mtcnn_int8_kept_or_rejected_consistently(mtcnn_bundle):
             f = spec.files["int8"]
             assert path.is_file() and f.quantization == "static-qdq" and f.precision == "int8"
             assert f.sha256 == sha256_file(path)
-            assert {g.metric for g in f.gates} == {"max_abs_diff", "box_iou_min"}
+            assert [g.metric for g in f.gates] == ["max_abs_diff", "box_iou_min", "box_iou_min"]
             assert all(g.passed for g in f.gates)
         else:
             assert spec.int8_status.startswith("rejected: ") and "threshold" in spec.int8_status
@@ -124,3 +124,94 @@ def test_box_agreement_gate():
     g = box_agreement_gate("x", boxes[:1], boxes, 0.9, "unit")
     assert not g.passed and g.value == 0.0
     assert box_agreement_gate("x", boxes[:0], boxes[:0], 0.9, "unit").passed
+
+
+# --- face encoder -----------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def face_inputs(nets):
+    from ugotme.export.vision_export import real_face_inputs
+    det = TorchMTCNN(nets)
+    return {"real": real_face_inputs(count=3, seed=11, detector=det),
+            "calib": real_face_inputs(count=4, seed=12, detector=det)}
+
+
+@pytest.fixture(scope="module")
+def face_bundle(tmp_path_factory, face_inputs):
+    from ugotme.export.inception_resnet_v1 import InceptionResnetV1
+    from ugotme.export.vision_export import export_face_encoder
+    torch.manual_seed(0)
+    model = InceptionResnetV1().eval()
+    folder = tmp_path_factory.mktemp("face_bundle")
+    spec = export_face_encoder(model, folder, int8=True, calib_faces=face_inputs["calib"],
+                               real_faces=face_inputs["real"], trained=False,
+                               weights_source="random init (test)")
+    return folder, spec, model
+
+
+def test_real_face_inputs_are_crops_and_deltas(face_inputs):
+    x = face_inputs["real"]
+    assert x.shape == (5, 3, 160, 160) and x.dtype == np.float32
+    assert -1.0 <= x[:3].min() and x[:3].max() < 1.0  # crops: (x - 127.5) / 128
+    np.testing.assert_array_equal(x[3], x[1] - x[0])  # deltas against the first crop
+    assert np.abs(x[3]).max() > 0.1  # the jitter really moves the crop
+
+
+@pytest.mark.slow
+def test_face_encoder_export_gates_and_int8(face_bundle, face_inputs):
+    from ugotme.runtime.manifest import ROLE_FACE
+    folder, spec, model = face_bundle
+    sig = graph_signature(ROLE_FACE)
+    assert spec.inputs == list(sig.inputs) and spec.outputs == list(sig.outputs)
+    assert not spec.trained and spec.weights_source == "random init (test)"
+    f = spec.files["fp32"]
+    assert f.file == "face_encoder.onnx" and f.sha256 == sha256_file(folder / f.file)
+    assert [g.name.split(":")[0] for g in f.gates] == ["random", "real"]
+    assert all(g.passed and g.value <= 1e-4 for g in f.gates)
+    sess = make_session(folder / f.file)
+    assert isinstance(sess.get_inputs()[0].shape[0], str)  # dynamic batch
+    for n in (1, 4):  # batch sizes other than the export example
+        x = face_inputs["calib"][:n]
+        with torch.no_grad():
+            want = model(torch.from_numpy(x)).numpy()
+        got = sess.run(None, {"faces": x})[0]
+        np.testing.assert_allclose(got, want, atol=1e-4)
+    # int8: kept with passing gates, or rejected with the file gone
+    path8 = folder / "face_encoder.int8.onnx"
+    if spec.int8_status == "kept":
+        f8 = spec.files["int8"]
+        assert path8.is_file() and f8.quantization == "static-qdq"
+        assert [g.metric for g in f8.gates] == ["cosine_min", "max_abs_diff", "deviation_over_spread"]
+        assert all(g.passed for g in f8.gates)
+        assert f8.size_bytes < f.size_bytes / 3
+    else:
+        assert spec.int8_status.startswith("rejected: ") and not path8.exists()
+        assert "int8" not in spec.files
+
+
+def test_relative_deviation_gate():
+    from ugotme.export.vision_export import relative_deviation_gate
+    e = np.eye(4, 8)  # unit rows, pairwise distance sqrt(2)
+    g = relative_deviation_gate("x", e + 0.01, e, 0.1, "unit")
+    assert g.passed and g.value == pytest.approx(0.01 * np.sqrt(8) / np.sqrt(2))
+    collapsed = np.ones((4, 8)) / np.sqrt(8) + np.eye(4, 8) * 1e-3  # nearly one vector for all
+    g = relative_deviation_gate("x", collapsed + 1e-3, collapsed, 0.1, "unit")
+    assert not g.passed and g.value > 1
+    with pytest.raises(ExportError):
+        relative_deviation_gate("x", e[:1], e[:1], 0.1, "unit")
+
+
+def test_keep_or_reject_deletes_a_failing_int8_file(tmp_path):
+    from ugotme.export.onnx_io import graph_file, max_abs_gate
+    from ugotme.export.vision_export import _keep_or_reject
+    from ugotme.runtime.manifest import GraphSpec
+    (tmp_path / "g.onnx").write_bytes(b"fp32")
+    spec = GraphSpec(inputs=[], outputs=[], files={"fp32": graph_file(tmp_path, "g.onnx", "fp32")},
+                     trained=True, weights_source="test")
+    (tmp_path / "g.int8.onnx").write_bytes(b"int8")
+    _keep_or_reject(spec, tmp_path, "g.int8.onnx", [max_abs_gate("a", np.ones(2), np.zeros(2), 0.5, "unit")])
+    assert spec.int8_status == "rejected: a max_abs_diff=1 (threshold 0.5)"
+    assert not (tmp_path / "g.int8.onnx").exists() and set(spec.files) == {"fp32"}
+    (tmp_path / "g.int8.onnx").write_bytes(b"int8")
+    _keep_or_reject(spec, tmp_path, "g.int8.onnx", [max_abs_gate("a", np.ones(2), np.ones(2), 0.5, "unit")])
+    assert spec.int8_status == "kept" and spec.files["int8"].quantization == "static-qdq"

@@ -1,0 +1,237 @@
+"""`ugotme export`: the default bundle (built once per session), bad inputs, and a reference-format
+checkpoint exported in exact mode and checked against the torch reference forward."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("transformers")
+
+from ugotme.cli import main as ugotme_main  # noqa: E402
+from ugotme.export import bundle_writer as bw  # noqa: E402
+from ugotme.export.checkpoint import CheckpointError  # noqa: E402
+from ugotme.runtime.bundle import BundleOptions, open_bundle  # noqa: E402
+from ugotme.runtime.errors import ManifestError  # noqa: E402
+from ugotme.runtime.manifest import GRAPH_ROLES, LABELS, Manifest, sha256_file, verify_hashes  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+MELD_DIR = REPO / ".." / "shared" / "data" / "meld"
+
+
+def _meld() -> Path:
+    if not (MELD_DIR / "train_sent_emo.csv").is_file():
+        pytest.skip(f"MELD transcripts not found in {MELD_DIR}")
+    return MELD_DIR.resolve()
+
+
+# --- the default bundle -------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_default_bundle_manifest(default_bundle):
+    m = Manifest.load(default_bundle)
+    assert m.labels == list(LABELS) and set(m.graphs) == set(GRAPH_ROLES)
+    assert set(m.exporter_versions) == {"torch", "onnx", "onnxruntime", "transformers", "tokenizers",
+                                        "numpy", "ugotme"}
+    assert "MiniLM" in m.graphs["text_encoder"].weights_source and m.graphs["text_encoder"].trained
+    assert all(m.graphs[r].trained for r in ("mtcnn_pnet", "mtcnn_rnet", "mtcnn_onet"))
+    if bw.default_weights() is None:
+        assert sorted(m.untrained_components) == ["face_encoder", "fusion"]
+        assert "UNTRAINED" in m.description
+    assert (m.fusion.variant, m.fusion.padding) == ("masked", "dynamic")
+    assert m.fusion.agreement_gates and all(g.passed for g in m.fusion.agreement_gates)
+    assert (m.text.pad_id, m.text.bos_id, m.text.eos_id, m.text.mask_token) == (0, 101, 102, "[MASK]")
+    assert m.text.truncation_side == "left" and m.text.max_tokens == 256 and m.text.hidden_size == 384
+    assert m.extra_files == {"tokenizer.json": sha256_file(default_bundle / "tokenizer.json")}
+    for role, g in m.graphs.items():
+        fp32 = g.files["fp32"]
+        assert fp32.gates and all(x.passed for x in fp32.gates), role
+        assert fp32.sha256 == sha256_file(default_bundle / fp32.file)
+        assert g.int8_status == "kept" or g.int8_status.startswith("rejected: "), (role, g.int8_status)
+        if "int8" in g.files:
+            assert all(x.passed for x in g.files["int8"].gates), role
+    whole = [x for x in m.graphs["fusion"].files["fp32"].gates if x.name.startswith("whole VL2E forward")]
+    assert len(whole) == 2 and whole[0].value < 1e-4 and "[0, 1, 7, 100]" in whole[0].inputs
+    # No temporary folder left beside the bundle.
+    assert not [p for p in default_bundle.parent.iterdir() if ".partial-" in p.name]
+
+
+@pytest.mark.slow
+def test_default_bundle_opens_and_refuses_a_corrupt_copy(default_bundle, tmp_path):
+    for precision in ("fp32", "auto"):
+        bundle = open_bundle(default_bundle, BundleOptions(precision=precision))
+        assert set(bundle.sessions) == set(GRAPH_ROLES)
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(default_bundle, copy)
+    with open(copy / "fusion.onnx", "r+b") as fh:
+        fh.seek(100)
+        fh.write(b"\x00\x01\x02\x03")
+    with pytest.raises(ManifestError, match="fusion.onnx"):
+        verify_hashes(Manifest.load(copy), copy)
+
+
+def test_existing_output_folder_is_refused(tmp_path, capsys):
+    out = tmp_path / "bundle"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    with pytest.raises(bw.BundleError, match="--overwrite"):
+        bw.build_bundle(bw.ExportOptions(out=out, default=True))
+    assert ugotme_main(["export", "--default", "--out", str(out)]) == 2
+    assert (out / "keep.txt").read_text() == "mine"
+    assert list(tmp_path.iterdir()) == [out]  # nothing half-written beside it
+
+
+def test_missing_and_corrupt_checkpoints_are_errors(tmp_path):
+    missing = tmp_path / "nope.pt"
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        bw.build_bundle(bw.ExportOptions(out=tmp_path / "b1", checkpoint=missing))
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"PK\x03\x04 this is not a torch file" * 10)
+    assert ugotme_main(["export", "--checkpoint", str(corrupt), "--out", str(tmp_path / "b2")]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["corrupt.pt"]
+
+
+@pytest.fixture(scope="module")
+def reference_ckpt(tmp_path_factory):
+    """A reference-format checkpoint (small RoBERTa text encoder) and its text-encoder folder with a
+    tokenizer that fits its 1000-entry vocabulary (a MELD BPE of 900 tokens)."""
+    from reference_checkpoint import make_reference_checkpoint
+
+    from ugotme.export.tokenizer_export import train_meld_bpe
+
+    root = tmp_path_factory.mktemp("refckpt")
+    text_dir = root / "text"
+    ckpt = root / "vl2e_reference.pt"
+    make_reference_checkpoint(ckpt, text_dir)
+    rec = train_meld_bpe(_meld(), text_dir, vocab_size=900)
+    assert rec.vocab_size <= 1000 and rec.pad_id == 1
+    (text_dir / "tokenizer_config.json").write_text(json.dumps({"tokenizer_class": "RobertaTokenizer"}))
+    return ckpt, text_dir
+
+
+def test_text_encoder_folder_that_does_not_match_is_an_error(reference_ckpt, tmp_path):
+    ckpt, _ = reference_ckpt
+    minilm = bw.minilm_dir()  # hidden 384, the checkpoint's text_linear expects 64
+    with pytest.raises(CheckpointError, match="does not match"):
+        bw.build_bundle(bw.ExportOptions(out=tmp_path / "b", checkpoint=ckpt, fmt="reference",
+                                         text_encoder_dir=minilm))
+    assert not (tmp_path / "b").exists() and list(tmp_path.iterdir()) == []
+
+
+def test_tokenizer_that_does_not_fit_the_encoder_is_an_error():
+    from ugotme.export.tokenizer_export import TokenizerRecord
+    from ugotme.export.vl2e import VL2EConfig
+
+    cfg = VL2EConfig(text_hidden=64, pad_id=1, text_encoder_config={"vocab_size": 1000, "hidden_size": 64})
+    rec = TokenizerRecord("tokenizer.json", "0" * 64, "x", 30522, 101, 102, 0, 103, "[MASK]")
+    with pytest.raises(bw.BundleError, match="does not match"):
+        bw._check_tokenizer_matches(rec, cfg)
+
+
+def test_pickled_reference_checkpoint_needs_trust_pickle(tmp_path):
+    from reference_checkpoint import make_reference_checkpoint
+
+    ckpt = tmp_path / "pickled.pt"
+    make_reference_checkpoint(ckpt, tmp_path / "text", pickled=True)
+    with pytest.raises(CheckpointError, match="--trust-pickle"):
+        bw.build_bundle(bw.ExportOptions(out=tmp_path / "b", checkpoint=ckpt, fmt="reference",
+                                         text_encoder_dir=tmp_path / "text"))
+
+
+@pytest.mark.slow
+def test_reference_checkpoint_exports_in_exact_mode_matching_the_torch_reference(reference_ckpt, tmp_path):
+    from ugotme.export.checkpoint import load_checkpoint
+    from ugotme.runtime.text import pad_batch
+
+    ckpt, text_dir = reference_ckpt
+    out = tmp_path / "ref-bundle"
+    m = bw.build_bundle(bw.ExportOptions(out=out, checkpoint=ckpt, fmt="reference", text_encoder_dir=text_dir,
+                                         meld_dir=_meld()))
+    assert (m.fusion.variant, m.fusion.padding, m.fusion.text_tokens, m.fusion.max_frames) == \
+        ("reference", "exact", 256, 100)
+    assert m.untrained_components == []
+    bundle = open_bundle(out)
+    shapes = {i.name: i.shape for i in bundle.sessions["fusion"].get_inputs()}
+    assert shapes["text_states"] == ["batch", 256, 64] and shapes["face_embeddings"] == ["batch", 100, 512]
+    whole = [x for x in m.graphs["fusion"].files["fp32"].gates if x.name.startswith("whole VL2E forward")]
+    assert whole[0].value < 1e-5
+    # Independently: the bundle's pieces vs the torch reference forward on new inputs.
+    model = load_checkpoint(ckpt, fmt="reference", text_encoder_dir=text_dir).model
+    rng = np.random.default_rng(7)
+    rows = [rng.integers(4, 900, n) for n in (12, 40)]
+    ids, tmask = pad_batch(rows, 256, 1)
+    faces = (rng.random((2, 100, 3, 160, 160), dtype=np.float32) * 2 - 1)
+    fmask = np.zeros((2, 100), np.int64)
+    fmask[0, :3] = 1
+    with torch.no_grad():
+        ref = model(torch.from_numpy(ids), torch.from_numpy(faces), torch.from_numpy(fmask)).numpy()
+    s = bundle.sessions
+    states = s["text_encoder"].run(None, {"input_ids": ids, "attention_mask": tmask})[0]
+    emb = np.zeros((2, 100, 512), np.float32)
+    emb[fmask == 1] = s["face_encoder"].run(None, {"faces": faces[fmask == 1]})[0]
+    got = s["fusion"].run(None, {"text_states": states, "text_mask": tmask, "face_embeddings": emb,
+                                 "face_mask": fmask})[0]
+    assert np.abs(got - ref).max() < 1e-5
+
+
+# --- options, default weights, CLI ---------------------------------------------------------------
+
+def test_default_weights_flags_come_from_checkpoint_metadata(tmp_path):
+    from transformers import BertConfig
+
+    from ugotme.export.checkpoint import save_checkpoint
+    from ugotme.export.vl2e import VL2E, VL2EConfig
+
+    hf = BertConfig(vocab_size=50, hidden_size=16, num_hidden_layers=1, num_attention_heads=2,
+                    intermediate_size=32)
+    model = VL2E(VL2EConfig.for_text_encoder(hf, variant="masked", hidden=16, heads=2, ffn=32),
+                 face_encoder=torch.nn.Identity())
+    assert bw.default_weights(tmp_path / "none.pt") is None
+    path = tmp_path / "vl2e_default.pt"
+    save_checkpoint(path, model, extra={"training": {"options": {"train_text_layers": 2,
+                                                                 "train_face_encoder": False}}})
+    dw = bw.default_weights(path)
+    assert dw.trained == {"text_encoder": True, "face_encoder": False, "fusion": True}
+    save_checkpoint(path, model, extra={"trained": {"text_encoder": False}, "weights_source": "run 7"})
+    dw = bw.default_weights(path)
+    assert dw.trained["text_encoder"] is False and dw.weights_source == "run 7"
+
+
+def test_options_need_exactly_one_source(tmp_path):
+    with pytest.raises(bw.BundleError, match="exactly one"):
+        bw.ExportOptions(out=tmp_path, default=True, paper_size=True)
+    with pytest.raises(bw.BundleError, match="exactly one"):
+        bw.ExportOptions(out=tmp_path)
+    with pytest.raises(bw.BundleError, match="variant"):
+        bw.ExportOptions(out=tmp_path, default=True, variant="fancy")
+
+
+def test_cli_flags_parse_into_options(tmp_path):
+    from ugotme.cli import build_parser
+    from ugotme.export.cli import options_from_args
+
+    args = build_parser().parse_args([
+        "export", "--checkpoint", "c.pt", "--format", "reference", "--text-encoder", "dir", "--trust-pickle",
+        "--variant", "reference", "--padding", "dynamic", "--int8", "--out", str(tmp_path / "o"),
+        "--overwrite", "--name", "n", "--version", "2", "--face-encoder-weights", "f.pt", "--meld-dir", "m"])
+    o = options_from_args(args)
+    assert (o.checkpoint, o.fmt, o.text_encoder_dir, o.trust_pickle, o.variant, o.padding, o.int8,
+            o.overwrite, o.name, o.version, o.face_encoder_weights, o.meld_dir) == (
+        Path("c.pt"), "reference", Path("dir"), True, "reference", "dynamic", True, True, "n", "2",
+        Path("f.pt"), Path("m"))
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["export", "--default", "--paper-size", "--out", "x"])
+
+
+def test_export_cli_module_does_not_import_torch():
+    code = "import sys, ugotme.export.cli; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
