@@ -169,11 +169,17 @@ class TorchBaseline:
             raise BaselineUnavailable(
                 f"bundle {manifest.bundle_name!r}: only the default and paper-size bundles can be rebuilt in "
                 "torch here (a checkpoint bundle's weights live in the user's checkpoint)")
+        from .dialogue import resolve_meld_dir  # noqa: PLC0415
+
+        meld_dir = resolve_meld_dir(meld_dir)  # the paper-size BPE is retrained from MELD train
         with tempfile.TemporaryDirectory(prefix="ugotme-baseline-") as tmp:
             opts = ExportOptions(out=Path(tmp) / "unused", variant=manifest.fusion.variant,
                                  padding=manifest.fusion.padding, meld_dir=meld_dir, **{source: True})
             t0 = time.perf_counter()
-            src = _load_source(opts, meld_dir, Path(tmp))
+            try:
+                src = _load_source(opts, meld_dir, Path(tmp))
+            except UGotMeError as exc:
+                raise BaselineUnavailable(f"the {source} torch model could not be rebuilt: {exc}") from exc
             log.info("baseline: rebuilt the %s torch model in %.1f s", source, time.perf_counter() - t0)
         # The exporter's random face-encoder init is not reproducible across processes (it is drawn
         # before seeding), so take the bundle's own face-encoder weights from its fp32 graph.

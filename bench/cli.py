@@ -46,6 +46,7 @@ class BenchOptions:
     meld_dir: Optional[Path] = None
     server_log: Optional[Path] = None
     baseline_turns: Optional[int] = None
+    exact_view: bool = False
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -85,6 +86,9 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--baseline-turns", type=int, default=None,
                    help="timed baseline turns per bundle (default 2, quick 1): each computes up to 100 "
                         "frames in torch eager and takes tens of seconds on 2 cores")
+    p.add_argument("--exact-view", action="store_true",
+                   help="for each dynamic-padding bundle also run the end-to-end stream on an exact-padding "
+                        "view of it (256 tokens, 100 face slots: the reference-exact mode's cost, same graphs)")
     p.add_argument("--meld-dir", type=Path, default=None,
                    help="MELD csv folder for real dialogue text (default $UGOTME_MELD_DIR or ../shared/data/meld)")
     p.add_argument("--server-log", type=Path, default=None, help="append the server process's log here")
@@ -101,8 +105,8 @@ def _run_cli(args: argparse.Namespace) -> int:
                             threads=args.threads, parts=parts, turns=args.turns,
                             turn_seconds=args.turn_seconds, precision=args.precision,
                             meld_dir=args.meld_dir, server_log=args.server_log,
-                            baseline_turns=args.baseline_turns,
-                            extra_meta={"command": "ugotme " + " ".join(sys.argv[1:])})
+                            baseline_turns=args.baseline_turns, exact_view=args.exact_view,
+                            extra_meta={"argv": list(sys.argv)})
     except ValueError as exc:
         log.error("%s", exc)
         return 2
@@ -118,6 +122,9 @@ def _run_cli(args: argparse.Namespace) -> int:
 def run_bench(opts: BenchOptions) -> dict[str, Any]:
     """Measure every bundle; returns {"rows", "meta", "table", "targets", "targets_text"} and writes
     the JSON/PNG files the options name."""
+    import dataclasses
+
+    from ..runtime.engine import EngineOptions
     from ..runtime.manifest import Manifest
     from .dialogue import load_dialogues
     from .machine import load_average, machine_info, versions
@@ -147,6 +154,8 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
         "threads": {"stage_sessions_intra_op": opts.threads, "stage_sessions_inter_op": 1,
                     "ort_allow_spinning": False, "torch_threads": opts.threads,
                     "server": "EngineOptions defaults: turn_threads 2, vision_threads 1, spinning off"},
+        "server_engine_options": {k: (str(v) if isinstance(v, Path) else v)
+                                  for k, v in dataclasses.asdict(EngineOptions()).items()},
         "stream": {"fps": stream_opts.fps, "size": f"{stream_opts.width}x{stream_opts.height}",
                    "turn_seconds": stream_opts.turn_seconds, "turns": stream_opts.turns,
                    "precision": stream_opts.precision},
@@ -163,6 +172,8 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
                                                for r, g in manifest.graphs.items()}}
         rows.extend(_bench_bundle(Path(bundle), label, opts, text, stage_opts, stream_opts, baseline_plan,
                                   baseline_frames, meta["bundles"][label]))
+        if opts.exact_view and manifest.fusion.padding == "dynamic" and "stream" in opts.parts:
+            rows.extend(_bench_exact_view(Path(bundle), opts, text, stream_opts, meta))
     meta["load_average_end"] = list(load_average())
     meta["elapsed_s"] = time.monotonic() - t0
     targets = evaluate(rows, meta)
@@ -229,6 +240,29 @@ def _bench_bundle(bundle: Path, label: str, opts: BenchOptions, text: Any, stage
         bundle_meta["stream"] = {k: v for k, v in raw.items() if k != "turns"}
         rows.extend(stream_rows)
     _link_ratios(rows, set_ratio)
+    return rows
+
+
+def _bench_exact_view(bundle: Path, opts: BenchOptions, text: Any, stream_opts: Any,
+                      meta: dict[str, Any]) -> list:
+    import tempfile
+
+    from ..runtime.manifest import Manifest
+    from .padding_view import exact_padding_view
+    from .streaming import run_stream
+
+    with tempfile.TemporaryDirectory(prefix="ugotme-exact-view-") as tmp:
+        view = exact_padding_view(bundle, Path(tmp) / "view")
+        manifest = Manifest.load(view)
+        label = bundle_label(manifest) + " (view)"
+        info = {"path": str(Path(bundle).resolve()), "name": manifest.bundle_name,
+                "version": manifest.bundle_version, "variant": manifest.fusion.variant, "padding": "exact",
+                "untrained": manifest.untrained_components,
+                "view": "exact-padding view of the bundle above (same graphs; text padded to "
+                        f"{manifest.fusion.text_tokens} tokens, {manifest.fusion.max_frames} face slots)"}
+        meta["bundles"][label] = info
+        rows, raw = run_stream(view, label, text, stream_opts, opts.server_log)
+        info["stream"] = {k: v for k, v in raw.items() if k != "turns"}
     return rows
 
 

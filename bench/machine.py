@@ -11,7 +11,7 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-__all__ = ["machine_info", "load_average", "versions", "peak_rss_mb", "rss_mb"]
+__all__ = ["machine_info", "load_average", "versions", "peak_rss_mb", "rss_mb", "largest_mappings"]
 
 _DISTS = ("ugotme", "numpy", "onnxruntime", "opencv-python-headless", "tokenizers", "pyzmq", "torch",
           "transformers", "onnx", "facenet-pytorch")
@@ -82,3 +82,26 @@ def rss_mb(pid: int) -> float:
 def peak_rss_mb(pid: int) -> float:
     """Peak resident set size (VmHWM) of process ``pid`` since it started, in MB (1e6 bytes)."""
     return _status_kb(pid, "VmHWM") * 1024 / 1e6
+
+
+def largest_mappings(pid: int, count: int = 3) -> list[dict[str, float]]:
+    """The ``count`` mappings of process ``pid`` with the most resident memory (/proc/PID/smaps):
+    size and RSS in MB and the mapped path ("" for anonymous memory such as numpy arrays)."""
+    maps: list[dict[str, float]] = []
+    current: dict = {}
+    try:
+        lines = Path(f"/proc/{pid}/smaps").read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return []
+    for line in lines:
+        head = line.split()
+        if not head:
+            continue
+        if "-" in head[0] and not head[0].endswith(":"):  # a mapping's header line
+            current = {"path": head[5] if len(head) > 5 else "", "size_mb": 0.0, "rss_mb": 0.0}
+            maps.append(current)
+        elif head[0] == "Size:" and current:
+            current["size_mb"] = int(head[1]) * 1024 / 1e6
+        elif head[0] == "Rss:" and current:
+            current["rss_mb"] = int(head[1]) * 1024 / 1e6
+    return sorted(maps, key=lambda m: -m["rss_mb"])[:count]

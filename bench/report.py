@@ -129,7 +129,7 @@ def _strict(obj: Any) -> Any:
 
 def write_json(path: Path, rows: Sequence[Row], meta: dict[str, Any]) -> None:
     data = _strict({"report_version": REPORT_VERSION, **meta, "rows": [r.as_dict() for r in rows]})
-    Path(path).write_text(json.dumps(data, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    Path(path).write_text(json.dumps(data, indent=1, allow_nan=False, default=str) + "\n", encoding="utf-8")
     log.info("wrote %s (%d rows)", path, len(rows))
 
 

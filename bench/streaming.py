@@ -30,7 +30,7 @@ from typing import Any, Optional
 
 from .dialogue import DialogueText
 from .frames import jpeg_frames
-from .machine import peak_rss_mb, rss_mb
+from .machine import largest_mappings, peak_rss_mb, rss_mb
 from .report import Row, latency_row, value_row
 
 log = logging.getLogger(__name__)
@@ -249,6 +249,7 @@ def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOpti
             if options.soak_minutes > 0:
                 raw["soak"] = turns.soak(options.soak_minutes * 60.0, server, options.rss_every_s)
             raw["peak_rss_mb"] = peak_rss_mb(server.pid)
+            raw["largest_mappings"] = largest_mappings(server.pid)
             raw["rss_end_mb"] = rss_mb(server.pid)
             raw["client"] = {"frames_sent": streamer.sent, "frames_refused": streamer.refused,
                              "schedule_slips": streamer.late}
@@ -348,8 +349,12 @@ def _rows(label: str, size: str, raw: dict[str, Any], options: StreamOptions) ->
         rows.append(value_row(f"{name}: server CPU", "stream", s["server_process_cores"], "cores", label,
                               f"vision worker thread {s.get('thread ugotme-vision cores', float('nan')):.2f} cores, "
                               f"frame receiver {s.get('thread ugotme-frames cores', float('nan')):.2f}"))
+    big = raw.get("largest_mappings") or [{}]
+    top = (f"; largest mapping {big[0].get('size_mb', 0):.0f} MB {big[0].get('path') or 'anonymous'} with "
+           f"{big[0].get('rss_mb', 0):.0f} MB resident" if big[0] else "")
     rows.append(value_row("server peak RSS", "memory", raw["peak_rss_mb"], "MB", label,
-                          f"VmHWM; RSS after start {raw['rss_after_start_mb']:.0f} MB, at end {raw['rss_end_mb']:.0f} MB"))
+                          f"VmHWM; RSS after start {raw['rss_after_start_mb']:.0f} MB, at end "
+                          f"{raw['rss_end_mb']:.0f} MB{top}"))
     if "soak" in raw:
         soak = raw["soak"]
         rows.append(value_row(f"RSS growth over {soak['seconds'] / 60:.1f} min soak", "memory",

@@ -48,7 +48,7 @@ def evaluate(rows: Sequence[Any], meta: dict[str, Any]) -> list[dict[str, Any]]:
             if paper and info.get("variant") == "masked" and info.get("padding") == "dynamic":
                 scope = "the target's configuration"
             elif paper:
-                scope = "reference-exact mode, reported beside the target"
+                scope = "reference-exact padding, reported beside the target"
             else:
                 scope = "paper-size target, shown for comparison"
             out.append(_target("turn end -> command p50", label, e2e.latency.median, TURN_P50_MS, False, "ms", scope))

@@ -49,15 +49,16 @@ MELD_ENV = "UGOTME_MELD_DIR"
 VARIANTS = ("reference", "masked")
 PADDINGS = ("exact", "dynamic")
 FORMATS = ("auto", "ugotme", "reference")
-# Default-bundle fusion sizes: those of the CPU training preset (export/train.py "cpu"), so trained
-# default weights drop in. hidden 256 / 8 heads / ffn 1024, 2+2 layers: 3.4 M fusion parameters;
-# the fusion graph costs a few ms per turn on 2 cores next to MiniLM's ~15 ms at 128 tokens.
+# Untrained default-bundle fusion sizes: those of the CPU training preset (export/train.py "cpu"):
+# hidden 256 / 8 heads / ffn 1024, 2+2 layers, 3.5 M parameters (14 MB); the fusion graph costs a
+# few ms per turn on 2 cores next to MiniLM's ~14 ms at 128 tokens. Shipped trained default weights
+# carry their own config (export/default_weights), which wins.
 DEFAULT_FUSION = dict(variant="masked", hidden=256, heads=8, ffn=1024, vision_layers=2, cross_layers=2)
 # Paper size: RoBERTa-large shape (DESIGN.md section 2); vocabulary = the MELD BPE's size.
 PAPER_TEXT = dict(num_hidden_layers=24, hidden_size=1024, num_attention_heads=16, intermediate_size=4096,
                   max_position_embeddings=514, pad_token_id=1, bos_token_id=0, eos_token_id=2,
                   type_vocab_size=1, layer_norm_eps=1e-5)
-REAL_PROMPTS = 24  # real MELD prompts used by the gates
+REAL_PROMPTS = 48  # real MELD prompts used by the gates (int8 agreement: <= 2 flips pass)
 # Used only when no MELD folder is available (written for this project, not MELD text).
 FALLBACK_TURNS = (
     "Hey, did you get the tickets for tonight?", "No, I thought you were going to get them!",
@@ -364,7 +365,6 @@ def _face_encoder(opts: ExportOptions) -> tuple[torch.nn.Module, bool, str]:
 def _default_source(opts: ExportOptions) -> _Source:
     from transformers import AutoModel
 
-    from .checkpoint import load_checkpoint
     from .vl2e import VL2E, VL2EConfig
 
     text_dir = minilm_dir()
@@ -498,7 +498,7 @@ def _real_prompts(tokenizer: Any, text_cfg: TextConfig, meld: Optional[Path]
         for i in range(len(turns)):
             if len(rows) >= REAL_PROMPTS:
                 break
-            # Spread the prompts over short and long contexts: one early turn and one late turn.
+            # Spread the prompts over short and long contexts: early, middle and late turns.
             if i not in (0, min(len(turns) - 1, 9), len(turns) // 2):
                 continue
             context = [Turn(t) for t in turns[max(0, i - text_cfg.context_turns):i]]

@@ -48,9 +48,12 @@ REAL_HEAD_ROWS = 8  # real prompts for the head-alone gate (the agreement/int8 g
 # to ~1e-2 in trained models; the argmax must agree almost everywhere.
 DYNAMIC_AGREEMENT_MIN = 0.95
 DYNAMIC_MAX_LOGIT_DEV = 0.05
-# int8 (text encoder or fusion) vs fp32 on real inputs, logits of the whole head.
+# int8 (text encoder or fusion) vs fp32 on real inputs: argmax of the head's logits and its 7
+# probabilities (what a reply carries). Measured on the default bundle (MiniLM int8, untrained head,
+# 24 prompts): agreement 23/24, max logit deviation 0.24; untrained heads have near ties, trained
+# ones agree more.
 INT8_AGREEMENT_MIN = 0.95
-INT8_MAX_LOGIT_DEV = 0.25
+INT8_MAX_PROB_DEV = 0.1
 
 
 def fusion_signature(vl2e: VL2E, padding: str) -> GraphSignature:
@@ -223,7 +226,7 @@ def _fusion_int8(spec: GraphSpec, bundle_dir: Path, fp32_file: Path, real: dict[
     ref = run_onnx(fp32_file, real)[0]
     what = "real MELD text states, random unit face embeddings"
     gates = [agreement_gate("argmax fusion int8 vs fp32", got, ref, INT8_AGREEMENT_MIN, what),
-             max_abs_gate("logits fusion int8 vs fp32", got, ref, INT8_MAX_LOGIT_DEV, what)]
+             prob_gate("probabilities fusion int8 vs fp32", got, ref, INT8_MAX_PROB_DEV, what)]
     keep_or_reject_int8(spec, bundle_dir, INT8_FILE, gates, "dynamic-per-channel")
 
 
@@ -263,7 +266,20 @@ def text_int8_logit_gates(vl2e: VL2E, fusion_file: Path, text_fp32: Path, text_i
     got = run_onnx(fusion_file, _feeds(s8, mask, faces, fmask))[0]
     what = f"{len(rows)} real MELD prompts; fusion fp32 on int8 vs fp32 text states; random unit faces"
     return [agreement_gate("argmax VL2E logits, text int8 vs fp32", got, ref, INT8_AGREEMENT_MIN, what),
-            max_abs_gate("VL2E logits, text int8 vs fp32", got, ref, INT8_MAX_LOGIT_DEV, what)]
+            prob_gate("VL2E probabilities, text int8 vs fp32", got, ref, INT8_MAX_PROB_DEV, what)]
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    z = np.asarray(logits, np.float64)
+    z = np.exp(z - z.max(-1, keepdims=True))
+    return z / z.sum(-1, keepdims=True)
+
+
+def prob_gate(name: str, got: np.ndarray, ref: np.ndarray, threshold: float, inputs: str) -> GateRecord:
+    """Max abs deviation of the softmax probabilities (metric ``max_abs_prob_diff``)."""
+    gate = max_abs_gate(name, softmax(got), softmax(ref), threshold, inputs)
+    gate.metric = "max_abs_prob_diff"
+    return gate
 
 
 def whole_forward_gates(vl2e: VL2E, *, text_file: Path, face_file: Path, fusion_file: Path,
@@ -275,7 +291,7 @@ def whole_forward_gates(vl2e: VL2E, *, text_file: Path, face_file: Path, fusion_
     rows: token-id rows of real prompts (one per frame count, reused cyclically); faces
     (N, 3, 160, 160) float32 in [-1, 1] with N >= max(frame_counts). Row i gets the first
     frame_counts[i] faces. Checked batched (padding present, as the mode pads) and, in dynamic mode,
-    each row alone at its own length.
+    each shorter row alone at its own length.
     """
     c = vl2e.config
     counts = list(frame_counts)
@@ -285,8 +301,8 @@ def whole_forward_gates(vl2e: VL2E, *, text_file: Path, face_file: Path, fusion_
     exact = fusion_cfg.padding == "exact"
     gates = []
     batches = [(list(range(len(counts))), "batched")]
-    if not exact:
-        batches += [([i], f"alone ({counts[i]} frames)") for i in range(len(counts))]
+    if not exact:  # short sequences at their own length (the longest is covered batched)
+        batches += [([i], f"alone ({counts[i]} frames)") for i in range(len(counts)) if counts[i] < max(counts)]
     all_onnx, all_torch = [], []
     text, face, fusion = _session(text_file), _session(face_file), _session(fusion_file)
     for idx, label in batches:

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ugotme.runtime.errors import UGotMeError
 from ugotme.runtime.manifest import ROLE_ONET, ROLE_RNET, DetectorConfig, graph_signature
 
 from .mtcnn_nets import ONet, PNet, RNet, load_mtcnn_nets
@@ -31,7 +32,7 @@ RNET_SIZE = int(graph_signature(ROLE_RNET).inputs[0].shape[-1])  # 24
 ONET_SIZE = int(graph_signature(ROLE_ONET).inputs[0].shape[-1])  # 48
 
 
-class ImageFormatError(ValueError):
+class ImageFormatError(UGotMeError, ValueError):
     """The image is not an (H, W, 3) uint8 RGB array."""
 
 
@@ -153,9 +154,14 @@ class TorchMTCNN:
         Returns boxes (N, 4) float32 x1, y1, x2, y2; probs (N,) float32; landmarks (N, 5, 2)
         float32 (x, y); largest box first.
         """
-        det = self.trace(image_rgb).detections
-        assert det is not None  # trace always fills it
+        det = self._detections(self.trace(image_rgb))
         return det.boxes, det.probs, det.landmarks
+
+    @staticmethod
+    def _detections(trace: CascadeTrace) -> Detections:
+        if trace.detections is None:  # _run always fills it; guard against a partial trace
+            raise RuntimeError("cascade trace has no detections")
+        return trace.detections
 
     def trace(self, image_rgb: np.ndarray) -> CascadeTrace:
         """Run the cascade and keep every stage's inputs and boxes (for parity tests, calibration)."""

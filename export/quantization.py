@@ -84,3 +84,18 @@ def session_outputs(path: Path, feeds: dict[str, np.ndarray], threads: int = 1) 
     """Outputs of one run (a fresh session; used by gates)."""
     sess: ort.InferenceSession = make_session(Path(path), SessionOptions(intra_op_threads=threads))
     return sess.run(None, feeds)
+
+
+def paired_latency_ms(paths: Sequence[Path], feeds: dict[str, np.ndarray], threads: int = 1,
+                      rounds: int = 15, warmup: int = 2) -> list[float]:
+    """Median ms of one run for each file, measured round-robin (one run of each per round) so
+    that load from other processes hits all files alike."""
+    sessions = [make_session(Path(p), SessionOptions(intra_op_threads=threads)) for p in paths]
+    times: list[list[float]] = [[] for _ in sessions]
+    for r in range(warmup + rounds):
+        for k, sess in enumerate(sessions):
+            t0 = time.perf_counter()
+            sess.run(None, feeds)
+            if r >= warmup:
+                times[k].append(time.perf_counter() - t0)
+    return [float(np.median(t) * 1e3) for t in times]

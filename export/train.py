@@ -70,7 +70,7 @@ class TrainOptions:
     meld_dir: str
     text_encoder_dir: str
     out: str
-    faces_dir: str = ""  # "" -> text only (face mask all zero)
+    faces_dir: str = ""  # "" -> text only (face mask all zero); else <dir>/{train,dev}/<clip>.npz
     preset: str = "cpu"
     epochs: int = 6
     batch_size: int = 32
@@ -155,6 +155,7 @@ class TrainResult:
     best_dev_weighted_f1: float
     history: list[EpochRecord] = field(default_factory=list)
     seconds: float = 0.0
+    utterances_with_faces: int = 0  # train + dev utterances that had a stored face sequence
 
 
 def state_path(out: Path) -> Path:
@@ -286,7 +287,7 @@ def _pad_ids(rows: Sequence[np.ndarray], pad_id: int, pad_to: Optional[int]) -> 
 # --- faces -------------------------------------------------------------------------------------
 
 class FaceStore:
-    """Per-utterance face sequences written by ``extract-faces`` (``<key>.npz``, see faces_extract).
+    """One split's face sequences written by ``extract-faces`` (``<key>.npz``, see faces_extract).
 
     ``embed`` (frozen face encoder) caches embeddings; otherwise crops are preprocessed per batch.
     """
@@ -300,6 +301,10 @@ class FaceStore:
         self.cfg = face_cfg
         self._load = load_face_sequence
         self._emb: dict[str, torch.Tensor] = {}
+
+    def count(self, keys: Sequence[str]) -> int:
+        """How many of ``keys`` have a non-empty stored face sequence."""
+        return sum(1 for k in keys if (c := self._load(self.dir, k)) is not None and len(c) > 0)
 
     def inputs(self, key: str) -> Optional[np.ndarray]:
         """(N, 3, 160, 160) float32 encoder inputs of ``key`` (N <= max_frames), or None."""
@@ -503,12 +508,18 @@ def train(opts: TrainOptions) -> TrainResult:
     config = _model_config(opts, text_encoder, text_cfg)
     model = VL2E(config, text_encoder=text_encoder)
     split_at = _freeze(model, opts)
-    faces = None
+    # MELD clip names repeat across splits (dia0_utt0 exists in train, dev and test): one folder
+    # per split, <faces_dir>/<split>/<clip>.npz, as extract-faces writes them per split folder.
+    faces: dict[str, FaceStore] = {}
+    with_faces = 0
     if opts.faces_dir:
-        faces = FaceStore(Path(opts.faces_dir), FacePreprocess(max_frames=opts.max_frames))
-        if not opts.train_face_encoder:
-            faces.cache_embeddings(model.vision_encoder,
-                                   [e.key for s in splits.values() for e in s])
+        for split, ex in splits.items():
+            faces[split] = FaceStore(Path(opts.faces_dir) / split, FacePreprocess(max_frames=opts.max_frames))
+            found = faces[split].count([e.key for e in ex])
+            with_faces += found
+            log.info("faces: %d of %d %s utterances have a face sequence", found, len(ex), split)
+            if not opts.train_face_encoder:
+                faces[split].cache_embeddings(model.vision_encoder, [e.key for e in ex])
     n_train = sum(p.numel() for p in model.parameters() if p.requires_grad)
     log.info("VL2E %s: %.1f M parameters, %.2f M trained (top %s text layers, face encoder %s)",
              config.variant, sum(p.numel() for p in model.parameters()) / 1e6, n_train / 1e6,
@@ -520,7 +531,7 @@ def train(opts: TrainOptions) -> TrainResult:
         for split, ex in splits.items():
             caches[split] = TextStateCache(model.context_encoder, ex, split_at, config.pad_id,
                                            bf16=opts.bf16)
-    runners = {s: _Runner(model, opts, caches.get(s), ex, faces) for s, ex in splits.items()}
+    runners = {s: _Runner(model, opts, caches.get(s), ex, faces.get(s)) for s, ex in splits.items()}
 
     optimizer = torch.optim.AdamW(_param_groups(model, opts), weight_decay=opts.weight_decay)
     steps_per_epoch = math.ceil(math.ceil(len(splits["train"]) / opts.batch_size) / opts.accumulation)
@@ -530,7 +541,6 @@ def train(opts: TrainOptions) -> TrainResult:
 
     history: list[EpochRecord] = []
     best_f1, best_epoch, start_epoch = -1.0, 0, 0
-    best_state: Optional[dict[str, torch.Tensor]] = None
     if resume_state is not None:
         model.load_state_dict(resume_state["model"])
         optimizer.load_state_dict(resume_state["optimizer"])
@@ -582,18 +592,17 @@ def train(opts: TrainOptions) -> TrainResult:
                  format_table(report, f"dev after epoch {epoch + 1}"))
         if report.weighted_f1 > best_f1:
             best_f1, best_epoch = report.weighted_f1, epoch + 1
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
             _save_best(out, model, opts, text_cfg, history, best_epoch, best_f1)
         _write_state(state_path(out), model, optimizer, scheduler, opts, epoch + 1, best_f1, best_epoch,
                      history)
         if opts.stop_after_epochs and epoch + 1 - start_epoch >= opts.stop_after_epochs:
             log.info("stopping after epoch %d as asked (resume with --resume)", epoch + 1)
             break
-    if best_state is None and not out.is_file():
+    if not out.is_file():
         raise TrainError("no epoch ran (resumed a finished run without a checkpoint?)")
     seconds = time.monotonic() - t_start
     log.info("done in %.0f s: best dev w-F1 %.2f at epoch %d -> %s", seconds, best_f1, best_epoch, out)
-    return TrainResult(str(out), best_epoch, best_f1, history, seconds)
+    return TrainResult(str(out), best_epoch, best_f1, history, seconds, with_faces)
 
 
 def _save_best(out: Path, model: VL2E, opts: TrainOptions, text_cfg: TextConfig,

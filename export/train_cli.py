@@ -39,7 +39,9 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
                    help="local Hugging Face model folder of the text encoder (e.g. MiniLM)")
     p.add_argument("--out", required=True, type=Path, help="checkpoint file to write (best dev model)")
     p.add_argument("--faces", type=Path, default=None,
-                   help="face sequences from `ugotme extract-faces` (without: text only, face mask 0)")
+                   help="face sequences from `ugotme extract-faces`, one folder per split: "
+                        "DIR/train/dia{D}_utt{U}.npz and DIR/dev/... (MELD clip names repeat across "
+                        "splits); without: text only (face mask 0)")
     p.add_argument("--preset", choices=["paper", "cpu"], default="cpu")
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch-size", type=int)

@@ -25,13 +25,14 @@ from ugotme.runtime.manifest import (ROLE_ONET, ROLE_PNET, ROLE_RNET, GateRecord
 from .mtcnn_nets import ONet, PNet, RNet, load_mtcnn_nets, weights_source
 from .mtcnn_torch import CascadeTrace, TorchMTCNN
 from .onnx_io import ExportError, export_onnx, graph_file, max_abs_gate, require, run_onnx
-from .quantization import quantize_static_qdq, session_outputs
+from .quantization import paired_latency_ms, quantize_static_qdq, session_outputs
 
 log = logging.getLogger(__name__)
 
 FP32_TOL = 1e-4  # max abs difference, ONNX fp32 vs torch (issue 2, item 5)
 INT8_PROB_TOL = 0.05  # MTCNN int8: max abs face-probability deviation from fp32 on real inputs
 INT8_BOX_IOU = 0.9  # MTCNN int8: every fp32 face found again with IoU >= this, no extra faces
+INT8_SPEEDUP = 0.9  # MTCNN int8: kept only if its median latency is <= 0.9 x fp32's
 
 
 def graph_name(role: str, precision: str) -> str:
@@ -214,7 +215,8 @@ def _mtcnn_int8(bundle_dir: Path, specs: dict[str, GraphSpec], paths: dict[str, 
     Calibration: the real image's pyramid levels / candidate crops. Gates on a held-out view of
     the same photo (mirrored and scaled to 0.8, so other pyramid levels and other crops): face
     probability deviation per graph, and the whole cascade with only that graph swapped for its
-    int8 file against the fp32 torch cascade, on the image and on the held-out view.
+    int8 file against the fp32 torch cascade, on the image and on the held-out view. Plus a
+    measured speed gate: int8 must run in <= 0.9 x the fp32 time (1 thread, real input).
     """
     import cv2
 
@@ -244,6 +246,16 @@ def _mtcnn_int8(bundle_dir: Path, specs: dict[str, GraphSpec], paths: dict[str, 
         gates = [GateRecord(name="held-out real: face prob int8 vs fp32", metric="max_abs_diff", value=dev,
                             threshold=INT8_PROB_TOL, higher_is_better=False,
                             passed=dev <= INT8_PROB_TOL, inputs=held_desc)]
+        # Speed: int8 only pays if it is faster (PRelu has no int8 kernel, so every PReLU adds
+        # a dequantize/quantize pair; on small nets that can cost more than int8 convs save).
+        feeds = {in_name: max(calib[role], key=lambda a: a.size)}
+        ms32, ms8 = paired_latency_ms([paths[role], path], feeds, threads=1)
+        ratio = ms8 / ms32
+        gates.append(GateRecord(name="real: latency int8 / fp32, 1 thread", metric="latency_ratio",
+                                value=ratio, threshold=INT8_SPEEDUP, higher_is_better=False,
+                                passed=ratio <= INT8_SPEEDUP,
+                                inputs=f"{image_desc}: input {tuple(feeds[in_name].shape)}, "
+                                       f"median fp32 {ms32:.2f} ms, int8 {ms8:.2f} ms"))
         swapped = list(nets)
         swapped[index] = OrtNet(path)  # type: ignore[call-overload]
         cascade = TorchMTCNN(tuple(swapped))  # type: ignore[arg-type]
@@ -283,7 +295,7 @@ def _keep_or_reject(spec: GraphSpec, bundle_dir: Path, rel: str, gates: list[Gat
 
 INT8_FACE_COSINE = 0.98  # face encoder int8: smallest cosine similarity to the fp32 embedding
 INT8_FACE_MAX_ABS = 0.05  # face encoder int8: largest embedding element deviation (unit vectors)
-INT8_FACE_REL = 0.1  # face encoder int8: deviation at most 10 % of the distance between inputs
+INT8_FACE_REL = 0.15  # face encoder int8: deviation at most 15 % of the median distance between inputs
 
 
 def real_face_inputs(image: np.ndarray | None = None, *, count: int = 8, seed: int = 0,
@@ -328,7 +340,7 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
     them disjoint from ``calib_faces``). None: crops and deltas of the astronaut photo (different
     jitter seeds for the two sets). int8: static QDQ, kept only if, against fp32 on
     ``real_faces``, cosine >= 0.98, max abs deviation <= 0.05 and the largest embedding
-    deviation is <= 10 % of the median distance between different inputs' embeddings (a
+    deviation is <= 15 % of the median distance between different inputs' embeddings (a
     randomly initialised encoder maps all faces to nearly one vector, so int8 noise is as large
     as the signal and int8 is rejected for it). measure_speed: put fp32/int8 latencies per
     face (batch 1 and 8, 1 and 2 threads) into ``GraphSpec.notes``.

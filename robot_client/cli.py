@@ -42,6 +42,7 @@ class RobotOptions:
     curve_dir: Optional[Path] = None
     client_name: str = "robot"
     timeout_s: float = 10.0
+    utterance_hints: bool = True  # native: send utterance_start at each human turn's start
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -65,6 +66,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--curve-dir", type=Path, help="keys folder from `ugotme keys` (native protocol)")
     p.add_argument("--client-name", default="robot", help="this robot's key name in --curve-dir")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each answer")
+    p.add_argument("--no-utterance-hints", dest="utterance_hints", action="store_false",
+                   help="do not send utterance_start at each human turn's start (native protocol)")
     p.set_defaults(func=_run)
 
 
@@ -75,7 +78,8 @@ def _options(args: argparse.Namespace) -> RobotOptions:
         quality=args.quality, width=args.width, height=args.height, turns=args.turns,
         frame_port=args.frame_port if args.frame_port is not None else (5000 if compat else 5560),
         turn_port=args.turn_port if args.turn_port is not None else (2021 if compat else 5561),
-        curve_dir=args.curve_dir, client_name=args.client_name, timeout_s=args.timeout)
+        curve_dir=args.curve_dir, client_name=args.client_name, timeout_s=args.timeout,
+        utterance_hints=getattr(args, "utterance_hints", True))
 
 
 def outcome_json(o: TurnOutcome) -> str:
@@ -122,7 +126,8 @@ def _run(args: argparse.Namespace) -> int:
         else:
             turns = load_script(Path(opts.turns))
         client = RobotClient(link, source, StreamOptions(fps=opts.fps, quality=opts.quality),  # type: ignore[arg-type]
-                             LoggingExecutor(), timeout_s=opts.timeout_s)
+                             LoggingExecutor(), timeout_s=opts.timeout_s,
+                             utterance_hints=opts.utterance_hints)
         report = client.run(turns, on_outcome=lambda o: (sys.stdout.write(outcome_json(o) + "\n"),
                                                           sys.stdout.flush()))
     except (UGotMeError, ScriptError, OSError) as exc:

@@ -122,6 +122,13 @@ class NativeLink:
                      speaker=speaker, from_robot=from_robot, person_id=person_id)
         return _expect(self.request(msg, timeout_s), P.TurnReply)
 
+    def utterance_start(self, stamp: float, speaker: Optional[str] = None,
+                        person_id: Optional[str] = None,
+                        timeout_s: Optional[float] = None) -> P.UtteranceStarted:
+        """Tell the server a human utterance started at ``stamp`` (frame clock); answered at once."""
+        msg = P.UtteranceStart(id=next(self._ids), stamp=stamp, speaker=speaker, person_id=person_id)
+        return _expect(self.request(msg, timeout_s), P.UtteranceStarted)
+
     def reset(self, timeout_s: Optional[float] = None) -> P.ResetDone:
         return _expect(self.request(P.Reset(next(self._ids)), timeout_s), P.ResetDone)
 
@@ -141,7 +148,8 @@ class NativeLink:
         self.close()
 
 
-def _expect(reply: P.Message, cls: type) -> "Union[P.Info, P.TurnReply, P.ResetDone, P.Stats]":
+def _expect(reply: P.Message, cls: type
+            ) -> "Union[P.Info, P.TurnReply, P.ResetDone, P.Stats, P.UtteranceStarted]":
     if not isinstance(reply, cls):
         raise P.MessageError(P.ERR_UNKNOWN_TYPE, f"expected {cls.TYPE!r}, got {reply.TYPE!r}")
     return reply

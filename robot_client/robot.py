@@ -58,8 +58,11 @@ class RobotClient:
 
     def __init__(self, link: Link, source: FrameSource, stream: Optional[StreamOptions] = None,
                  executor: Optional[ExpressionExecutor] = None, head: Optional[HeadTurner] = None,
-                 timeout_s: float = 10.0) -> None:
+                 timeout_s: float = 10.0, utterance_hints: bool = True) -> None:
+        """utterance_hints: (native link) send ``utterance_start`` at each human turn's start,
+        as the robot's VAD would, so the server streams the utterance's face encodings."""
         self.link = link
+        self.utterance_hints = utterance_hints
         self.executor = executor or LoggingExecutor()
         self.head = head
         self.timeout_s = timeout_s
@@ -76,8 +79,14 @@ class RobotClient:
         self.streamer.start()
         try:
             for turn in turns:
+                began: Optional[float] = None
+                if self.utterance_hints and turn.human and isinstance(self.link, NativeLink):
+                    began = start + warmup_s + turn.start  # on the frames' clock (time.time())
+                    _sleep_until(began)
+                    if not self.hint(began):
+                        began = None
                 _sleep_until(start + warmup_s + turn.at)
-                outcome = self.play(turn)
+                outcome = self.play(turn, began=began)
                 report.outcomes.append(outcome)
                 if on_outcome is not None:
                     on_outcome(outcome)
@@ -91,8 +100,21 @@ class RobotClient:
         report.seconds = time.time() - start
         return report
 
-    def play(self, turn: ScriptTurn) -> TurnOutcome:
-        """Send one turn now (its end is now) and execute the answer."""
+    def hint(self, stamp: float, speaker: Optional[str] = None) -> bool:
+        """Send the utterance-start hint (native link); False when it could not be delivered
+        (the turn still carries its own start, so nothing else depends on it)."""
+        if not isinstance(self.link, NativeLink):
+            return False
+        try:
+            self.link.utterance_start(stamp, speaker=speaker, timeout_s=self.timeout_s)
+        except UGotMeError as exc:
+            log.warning("utterance_start at %.3f failed: %s", stamp, exc)
+            return False
+        return True
+
+    def play(self, turn: ScriptTurn, began: Optional[float] = None) -> TurnOutcome:
+        """Send one turn now (its end is now) and execute the answer. ``began``: the stamp of its
+        utterance_start hint, used as the turn's start (else end - duration)."""
         if self.head is not None and turn.direction_deg is not None:
             self.head.on_sound_direction(turn.direction_deg)
         end = time.time()
@@ -103,7 +125,8 @@ class RobotClient:
                 if turn.reset:
                     outcome.reply = self.link.reset(self.timeout_s)
                 else:
-                    outcome.reply = self.link.turn(turn.text, end, start=end - turn.duration,
+                    outcome.reply = self.link.turn(turn.text, end,
+                                                   start=began if began is not None else end - turn.duration,
                                                    speaker=turn.speaker, from_robot=turn.robot,
                                                    timeout_s=self.timeout_s)
             elif turn.reset:

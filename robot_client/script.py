@@ -11,6 +11,8 @@ Script lines (blank lines and lines starting with ``#`` are skipped)::
 ``duration``: how long it was spoken (its frames are the last ``duration`` seconds before
 ``at``; default 2 s); ``robot``: the robot's own sentence (context only); ``reset``: start a new
 dialogue; ``direction_deg``: the sound direction the robot's microphones reported (turns the head).
+A human turn's start (``at - duration``, :attr:`ScriptTurn.start`) is when the robot client sends
+the native ``utterance_start`` hint, as a VAD would (RobotClient ``utterance_hints``).
 """
 
 from __future__ import annotations
@@ -38,6 +40,15 @@ class ScriptTurn:
     robot: bool = False
     reset: bool = False
     direction_deg: Optional[float] = None
+
+    @property
+    def start(self) -> float:
+        """Seconds after the start of streaming at which the utterance began (``at - duration``)."""
+        return self.at - self.duration
+
+    @property
+    def human(self) -> bool:
+        return not self.robot and not self.reset
 
 
 def parse_line(line: str, where: str = "line") -> Optional[ScriptTurn]:

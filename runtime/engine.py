@@ -20,7 +20,26 @@ speculative embeddings it cannot reuse (``vision_tail_ms``), and runs fusion and
 worker paused. With ``worker=False`` all vision work happens at the end of the turn (tests,
 ablation); the result is the same as with the worker when nothing is strided. Under load (more
 than ``stride_backlog`` frames waiting) the worker strides frames, and at a turn's end at most
-``tail_max_frames`` unprocessed frames are processed; strided frames are counted and not used.
+``tail_max_frames`` unprocessed frames are processed (``tail_max_frames_with_faces``, default 0,
+when the frames already processed hold a speaker face); strided frames are counted and not used.
+
+Neutral faces and the speech-start hint. The neutral face is the first face of the turn's own
+frames (as in training), so an embedding depends on which face is the utterance's first. ASR
+reports a turn only at its end; by default the worker encodes speculatively against the first
+speaker face it saw after the previous turn, which is right when the person starts speaking at
+once. ``begin_utterance(start)`` (the robot's VAD knows when speech began; the native protocol's
+``utterance_start``) re-anchors the speculation on the first speaker face at/after ``start``; a
+turn whose start is within ``hint_tolerance`` of it is taken to start there, so every streamed
+embedding is reused and the result equals the no-worker path for the same frames. Without a hint,
+a turn that began later than the worker's anchor needs its faces encoded again at its end: then at
+most ``tail_max_faces`` of those faces, spread uniformly over the turn (first face kept as the
+neutral), are encoded and used, the rest counted in ``frames_skipped``, with a note.
+``neutral_anchor="segment"`` instead takes the worker's anchor as the neutral face (differs from
+training).
+
+Counting per turn: ``frames_skipped`` = strided frames + faces left out (beyond ``max_frames``,
+over ``tail_max_faces``); ``frames_failed`` = frames that could not be used (corrupt JPEG,
+overwritten in the ring before being processed, face box outside the frame).
 
 A turn's frames are those with ``start <= timestamp <= end`` (``start = end - duration`` when
 start is None), whatever order they arrived in (frames are kept sorted by timestamp; late frames
@@ -72,11 +91,15 @@ Buffer = Union[bytes, bytearray, memoryview, np.ndarray]
 VISION_ROLES = (ROLE_PNET, ROLE_RNET, ROLE_ONET, ROLE_FACE)
 TURN_ROLES = (ROLE_TEXT, ROLE_FUSION)
 
-__all__ = ["Engine", "EngineOptions", "EngineStats", "NeutralFaceError"]
+__all__ = ["Engine", "EngineClosedError", "EngineOptions", "EngineStats", "NeutralFaceError"]
 
 
 class NeutralFaceError(UGotMeError, ValueError):
     """A neutral face image to register holds no usable face."""
+
+
+class EngineClosedError(UGotMeError, RuntimeError):
+    """The Engine was used after close()."""
 
 
 @dataclass(frozen=True)
@@ -96,7 +119,25 @@ class EngineOptions:
     vision_stride: "auto" (stride when more than stride_backlog frames wait) | "off".
     tail_max_frames: with the worker on and vision_stride "auto", at most this many of a turn's
       frames the worker has not reached are processed at the turn's end (spread uniformly, the
-      rest counted as strided): bounds the turn latency when the worker lags. "off" does them all.
+      rest counted as strided): bounds the turn latency when the worker lags.
+    tail_max_frames_with_faces: the same bound when the frames the worker did process already
+      hold a speaker face (default 0: the turn is answered with its streamed faces and the last
+      frames the worker had not reached are counted as strided; decoding and detecting them at
+      the end cost 60-100 ms a 720p frame on this host, and with "first" frame selection they
+      are the least needed). tail_max_frames then only applies to a turn with no streamed face.
+    tail_max_faces: with the worker on and vision_stride "auto", when more than this many of the
+      turn's selected faces have no reusable speculative embedding (the turn began later than the
+      face the worker anchored on and no begin_utterance hint said so, or the worker lagged),
+      only a uniform subset of this many of those faces is encoded and used (frame_selection is
+      applied first; the first face, the neutral, always stays; faces already encoded stay too),
+      the rest counted in frames_skipped and a note added. Sized for the tail: the int8
+      default-bundle face encoder (one thread, as the vision sessions run) took 31-43 ms a face in
+      batches of 4 on this host at load 6.6 on 2 cores, an estimated 12-15 ms idle, so 4 faces
+      keep the encoding near 60 ms. None: no limit. vision_stride "off" lifts both tail bounds
+      (exact processing, tests).
+    hint_tolerance: seconds; a turn whose start lies within this of the latest begin_utterance
+      hint is taken to start at the hint (one frame period at 25 FPS by default), so the worker's
+      speculative encodings, anchored on the hint, are reused.
     worker: False runs all vision work at the end of each turn.
     neutral_anchor: "window" (default, as in training): the neutral face is the first face of the
       turn's own frames; the worker's speculative encodings are reused only when that face is the
@@ -124,6 +165,9 @@ class EngineOptions:
     vision_stride: str = "auto"
     stride_backlog: int = 8
     tail_max_frames: int = 4
+    tail_max_frames_with_faces: int = 0
+    tail_max_faces: Optional[int] = 4
+    hint_tolerance: float = 0.04
     neutral_anchor: str = "window"
     encode_batch: int = 4
     worker: bool = True
@@ -141,7 +185,14 @@ class EngineOptions:
         if self.max_frames is not None and self.max_frames < 1:
             raise ValueError(f"max_frames must be >= 1, got {self.max_frames}")
         if self.stride_backlog < 1 or self.encode_batch < 1 or self.tail_max_frames < 0:
-            raise ValueError("stride_backlog and encode_batch must be >= 1")
+            raise ValueError("stride_backlog and encode_batch must be >= 1, tail_max_frames >= 0")
+        if self.tail_max_frames_with_faces < 0:
+            raise ValueError(f"tail_max_frames_with_faces must be >= 0, "
+                             f"got {self.tail_max_frames_with_faces}")
+        if self.tail_max_faces is not None and self.tail_max_faces < 1:
+            raise ValueError(f"tail_max_faces must be >= 1 or None, got {self.tail_max_faces}")
+        if not (math.isfinite(self.hint_tolerance) and self.hint_tolerance >= 0):
+            raise ValueError(f"hint_tolerance must be a finite number >= 0, got {self.hint_tolerance}")
         if self.prompt not in ("deployment", "training"):
             raise ValueError(f"prompt {self.prompt!r} not in ('deployment', 'training')")
 
@@ -170,6 +221,8 @@ class EngineStats:
     frames_tail: int = 0  # frames processed at the end of a turn rather than streamed
     faces_encoded_tail: int = 0
     faces_reused: int = 0  # speculative worker encodings reused by a turn
+    utterance_hints: int = 0  # begin_utterance calls
+    hints_used: int = 0  # human turns whose start matched the latest hint
     worker_running: bool = False
     untrained_components: list[str] = field(default_factory=list)
 
@@ -208,6 +261,9 @@ class Engine:
         self._no_turn = threading.Event()  # cleared while a turn (or registration) needs the cores
         self._no_turn.set()
         self._stream_reset = threading.Event()  # a turn ended: restart the worker's speculation
+        self._hint_lock = threading.Lock()  # guards _hint only (never held during inference)
+        self._hint: Optional[tuple[float, Optional[str]]] = None  # latest utterance start, person
+        self._hint_dirty = threading.Event()  # the worker has to (re)apply _hint
         self._stop = threading.Event()
         self._next = 0  # next ring index for the worker
         self._turn_id = 0
@@ -244,8 +300,10 @@ class Engine:
         """Store one frame (copied once into the ring; never waits for inference).
 
         data: JPEG bytes or raw bgr8/rgb8 pixels (width*height*3 bytes), any bytes-like object;
-        timestamp: acquisition time (s). Raises FrameDecodeError (counted) when refused.
+        timestamp: acquisition time (s). Raises FrameDecodeError (counted) when refused,
+        EngineClosedError after close().
         """
+        self._check_open()
         try:
             self._ring.push(data, timestamp, seq, fmt, width, height)
         finally:
@@ -271,6 +329,10 @@ class Engine:
                 if self._stream_reset.is_set():
                     self._stream_reset.clear()
                     self._vision.reset_stream()
+                    self._hint_dirty.set()  # a pending hint for the next utterance survives
+                if self._hint_dirty.is_set():
+                    self._hint_dirty.clear()
+                    self._apply_hint()
                 if lost:
                     self._vision.counters.frames_dropped += lost
                 if not self._no_turn.is_set():
@@ -296,6 +358,16 @@ class Engine:
                     continue
             self._ring.wait_for_push(self._next, timeout=0.1)
 
+    def _apply_hint(self) -> None:
+        """(Worker, vision lock held.) Re-anchor the speculation on the latest hint, if any."""
+        with self._hint_lock:
+            hint = self._hint
+        if hint is None:
+            return
+        start, person_id = hint
+        neutral = self._neutral.get(person_id) if person_id is not None else None
+        self._safe(self._vision.begin_segment, start, neutral, person_id)
+
     @staticmethod
     def _safe(fn, *args) -> None:
         try:
@@ -315,11 +387,57 @@ class Engine:
         self._no_turn.set()
 
     # --- turns --------------------------------------------------------------------------
+    def begin_utterance(self, start: float, person_id: Optional[str] = None) -> None:
+        """A human utterance started at ``start`` (frame clock, seconds; from the robot's VAD/ASR).
+
+        Cheap and thread-safe: it records the hint and returns; the worker applies it before its
+        next frame, re-anchoring its speculative face encodings on the first speaker face
+        at/after ``start`` (against ``person_id``'s registered neutral face when there is one),
+        so the turn that ends this utterance (its start within ``hint_tolerance`` of ``start``)
+        reuses them and only the frames not yet processed remain for its end. The turn's result
+        is the same as without the worker for the same frames. A later hint replaces an earlier
+        one; a human turn ending at/after ``start`` uses it up. Raises TurnError for a start that
+        is not a finite number, EngineClosedError after close().
+        """
+        self._check_open()
+        if isinstance(start, bool) or not isinstance(start, numbers.Real) or not math.isfinite(start):
+            raise TurnError(f"utterance start {start!r} is not a finite number of seconds")
+        if person_id is not None and (not isinstance(person_id, str) or not person_id):
+            raise TurnError(f"person_id {person_id!r} must be a non-empty string")
+        with self._hint_lock:
+            self._hint = (float(start), person_id)
+        self._hint_dirty.set()
+        with self._stats_lock:
+            self._stats.utterance_hints += 1
+
+    def _take_hint(self, start: float, person_id: Optional[str]) -> tuple[float, Optional[str], bool]:
+        """The turn's start snapped to a matching hint (and the hint's person when the turn names
+        none); True when the hint matched."""
+        with self._hint_lock:
+            hint = self._hint
+        if hint is None or abs(start - hint[0]) > self.options.hint_tolerance:
+            return start, person_id, False
+        return hint[0], person_id if person_id is not None else hint[1], True
+
+    def _consume_hint(self, end: float) -> None:
+        """After a human turn: a hint at/before its end belonged to it (or is stale); a later one
+        is for the next utterance and is applied again after the stream reset."""
+        with self._hint_lock:
+            if self._hint is not None and self._hint[0] <= end:
+                self._hint = None
+        self._hint_dirty.set()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise EngineClosedError("the Engine is closed")
+
     def on_turn(self, text: str, start: Optional[float], end: float, speaker: Optional[str] = None,
                 from_robot: bool = False, duration: Optional[float] = None,
                 person_id: Optional[str] = None) -> TurnResult:
-        """Answer one dialogue turn (see the module docstring). Raises TurnError when invalid."""
+        """Answer one dialogue turn (see the module docstring). Raises TurnError when invalid,
+        EngineClosedError after close()."""
         t0 = time.perf_counter()
+        self._check_open()
         try:
             turn = Turn(text, speaker, bool(from_robot))
             start, end = self._window(start, end, duration)
@@ -332,8 +450,9 @@ class Engine:
             turn_id = self._turn_id
             if turn.from_robot:
                 return self._robot_turn(turn, turn_id, t0)
+            start, person_id, hinted = self._take_hint(start, person_id)
             try:
-                return self._human_turn(turn, turn_id, start, end, person_id, t0)
+                return self._human_turn(turn, turn_id, start, end, person_id, t0, hinted)
             except TurnError:  # e.g. the training prompt needs a speaker name the turn lacks
                 with self._stats_lock:
                     self._stats.turn_errors += 1
@@ -376,7 +495,7 @@ class Engine:
         return result
 
     def _human_turn(self, turn: Turn, turn_id: int, start: float, end: float,
-                    person_id: Optional[str], t0: float) -> TurnResult:
+                    person_id: Optional[str], t0: float, hinted: bool = False) -> TurnResult:
         timings = StageTimings()
         notes: list[str] = []
         neutral = self._neutral.get(person_id) if person_id is not None else None
@@ -391,13 +510,17 @@ class Engine:
             try:
                 t = time.perf_counter()
                 refs = self._ring.window(start, end)
-                tail_limit = (self.options.tail_max_frames
-                              if self.options.worker and self.options.vision_stride == "auto" else None)
+                bounded = self.options.worker and self.options.vision_stride == "auto"
                 faces = self._vision.turn_faces(refs, self._max_frames, self.options.frame_selection,
-                                                neutral, person_id, tail_limit=tail_limit,
-                                                neutral_anchor=self.options.neutral_anchor)
+                                                neutral, person_id,
+                                                tail_limit=self.options.tail_max_frames if bounded else None,
+                                                neutral_anchor=self.options.neutral_anchor,
+                                                face_limit=self.options.tail_max_faces if bounded else None,
+                                                tail_limit_with_faces=(self.options.tail_max_frames_with_faces
+                                                                       if bounded else None))
                 self._stream_reset.clear()
                 self._vision.reset_stream()
+                self._consume_hint(end)
                 timings.vision_tail_ms = (time.perf_counter() - t) * 1e3
                 probs = self._fuse(states, text_mask, faces.embeddings, timings)
             finally:
@@ -422,6 +545,7 @@ class Engine:
             s.frames_tail += faces.tail_frames
             s.faces_encoded_tail += faces.tail_encoded
             s.faces_reused += faces.reused
+            s.hints_used += int(hinted)
         result = self._result(turn_id, False)
         result.emotion = emotion
         result.probabilities = {lab: float(p) for lab, p in zip(LABELS, probs)}
@@ -430,6 +554,7 @@ class Engine:
         result.face_frames = len(faces.embeddings)
         result.frames_in_window = faces.frames_in_window
         result.frames_skipped = faces.frames_skipped
+        result.frames_failed = faces.frames_failed
         result.notes = notes
         timings.total_ms = (time.perf_counter() - t0) * 1e3
         result.timings = timings
@@ -468,6 +593,7 @@ class Engine:
 
         Raises FrameDecodeError for undecodable data and NeutralFaceError when no face qualifies.
         """
+        self._check_open()
         if not isinstance(person_id, str) or not person_id:
             raise ValueError("person_id must be a non-empty string")
         frame = decode_frame(image, fmt, width, height)
@@ -487,6 +613,7 @@ class Engine:
 
     def reset(self) -> None:
         """Start a new dialogue: forget the context (buffered frames are kept)."""
+        self._check_open()
         with self._turn_lock:
             self._context.reset()
             self._stream_reset.set()
@@ -504,6 +631,7 @@ class Engine:
                 out_of_order_frames=self._ring.out_of_order, faces_found=c.faces_found, turns=s.turns,
                 robot_turns=s.robot_turns, turn_errors=s.turn_errors, frames_tail=s.frames_tail,
                 faces_encoded_tail=s.faces_encoded_tail, faces_reused=s.faces_reused,
+                utterance_hints=s.utterance_hints, hints_used=s.hints_used,
                 worker_running=bool(self._worker and self._worker.is_alive()),
                 untrained_components=list(s.untrained_components))
 
@@ -511,7 +639,8 @@ class Engine:
         """Block until the worker has processed every frame pushed so far (tests, offline runs)."""
         deadline = time.monotonic() + timeout
         while self._worker is not None and self._worker.is_alive():
-            if self._next >= self._ring.next_index and not self._vision.pending:
+            if (self._next >= self._ring.next_index and not self._vision.pending
+                    and not self._hint_dirty.is_set()):
                 return True
             if time.monotonic() > deadline:
                 return False

@@ -56,12 +56,14 @@ def read_turns(path: Path) -> list[tuple[int, dict[str, Any]]]:
     return turns
 
 
-def run_infer(opts: InferOptions, out: TextIO = sys.stdout) -> int:
+def run_infer(opts: InferOptions, out: Optional[TextIO] = None) -> int:
+    """``out``: where the JSON lines go (None: sys.stdout at call time, not at import time)."""
     import cv2
 
     from .engine import Engine, EngineOptions
     from .errors import UGotMeError
 
+    out = out if out is not None else sys.stdout
     turns = read_turns(opts.turns)
     cap = cv2.VideoCapture(str(opts.video))
     if not cap.isOpened():

@@ -56,3 +56,4 @@ class TurnResult:
     untrained_components: list[str]
     timings: StageTimings = field(default_factory=StageTimings)
     notes: list[str] = field(default_factory=list)  # documented fallbacks taken, in words
+    frames_failed: int = 0  # window frames unusable: corrupt JPEG, overwritten before processing

@@ -22,6 +22,12 @@ Who computes what (see ``engine.py`` for the threads):
   expensive part) are always streamed. With ``neutral_anchor="segment"`` the neutral face is that
   first face seen since the previous turn (when it overlaps the sequence's first face), so every
   speculative embedding is reusable and only the last frames are processed at the turn's end.
+* :meth:`VisionCache.begin_segment` (an utterance-start hint) replays the running track from the
+  hinted start over the cached detections, so the anchor is the first speaker face at/after it:
+  the window track of a turn starting there picks the same faces and the same neutral, and every
+  speculative embedding is reused (results equal the no-worker path's).
+* ``face_limit`` bounds the faces encoded at a turn's end: beyond it a uniform subset of the
+  faces to encode is used (first face kept as neutral) and the rest count as skipped.
 """
 
 from __future__ import annotations
@@ -64,11 +70,12 @@ class TurnFaces:
     embeddings: np.ndarray
     frames_in_window: int
     frames_with_face: int  # frames of the window whose face belongs to the sequence
-    frames_skipped: int  # strided + beyond max_frames + decode errors + dropped
+    frames_skipped: int  # strided + faces not selected (beyond max_frames, over the face limit)
     tail_frames: int  # frames detected at the turn's end (not streamed)
     tail_encoded: int  # faces encoded at the turn's end
     reused: int  # embeddings taken from the worker's speculation
     notes: list[str] = field(default_factory=list)
+    frames_failed: int = 0  # undecodable, overwritten before processing, or uncroppable
 
 
 def select_frames(n: int, max_frames: int, mode: str) -> list[int]:
@@ -114,6 +121,11 @@ class VisionCache:
         self._anchor_box: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         self._anchor_face = np.zeros((3, size, size), np.float32)
         self._pending: list[int] = []  # slots with a speculative crop still to encode
+        # set by begin_segment (an utterance-start hint): frames stamped before it are not
+        # speculated on, and a known person's registered neutral replaces the anchor
+        self._segment_start: Optional[float] = None
+        self._person_key: Optional[Hashable] = None
+        self._person_face: Optional[np.ndarray] = None
 
     # --- per frame ----------------------------------------------------------------------
     def has(self, ref: FrameRef) -> bool:
@@ -165,6 +177,8 @@ class VisionCache:
         faces = self.detector.detect(frame.image, frame.channel_order)
         s = ref.slot
         tracker = self.stream_track if speculative else track
+        if speculative and self._segment_start is not None and ref.timestamp < self._segment_start:
+            tracker = None  # a late frame from before the utterance began: not speculated on
         pick = tracker.update(faces, frame.width) if tracker is not None else None
         cropped = pick is not None and self._crop_into(s, frame.image, frame.channel_order, faces[pick])
         if not self.ring.is_current(ref):  # overwritten while we read it: discard everything
@@ -177,14 +191,19 @@ class VisionCache:
         self.counters.frames_decoded += 1
         if any(f.score >= self.track_options.min_confidence for f in faces):
             self.counters.faces_found += 1
-        if cropped and speculative:
-            if self._anchor is None:
-                self._anchor = (ref.index, int(pick))
-                self._anchor_ts, self._anchor_box = ref.timestamp, tuple(faces[pick].box)
-                self.pre.preprocess(self._crops[s], (0, 0, self.pre.size, self.pre.size),
-                                    self.pre.config.channel_order, out=self._anchor_face)
-            self._pending.append(s)
+        if cropped and speculative and tracker is not None:
+            self._speculate(ref, int(pick))
         return OK, pick
+
+    def _speculate(self, ref: FrameRef, k: int) -> None:
+        """Queue the stored crop of ``ref`` (face k) for speculative encoding; the first one
+        since the stream was reset becomes the anchor."""
+        s = ref.slot
+        if self._anchor is None:
+            self._anchor = (ref.index, k)
+            self._anchor_ts, self._anchor_box = ref.timestamp, tuple(self._faces[s][k].box)
+            self._preprocess_slot(s, self._anchor_face)
+        self._pending.append(s)
 
     def _recrop(self, ref: FrameRef, k: int) -> bool:
         frame = self._decode(ref)
@@ -218,13 +237,18 @@ class VisionCache:
                 self._emb_key[slot] = keys[i + j]
 
     def flush_speculative(self, max_batch: Optional[int] = None) -> int:
-        """Encode pending speculative crops against the worker's anchor. Returns faces encoded."""
+        """Encode pending speculative crops against the worker's neutral (the anchor, or the
+        hinted person's registered neutral). Returns faces encoded."""
         if not self._pending or self._anchor is None:
             return 0
         take = self._pending[:max_batch or len(self._pending)]
         slots = [s for s in take if self._crop_face[s] >= 0]
-        keys = [self._key(self._anchor, int(self._crop_face[s])) for s in slots]
-        self._encode_slots(slots, keys, self._anchor_face)
+        if self._person_face is not None:
+            neutral_key, neutral_face = self._person_key, self._person_face
+        else:
+            neutral_key, neutral_face = self._anchor, self._anchor_face
+        keys = [self._key(neutral_key, int(self._crop_face[s])) for s in slots]
+        self._encode_slots(slots, keys, neutral_face)
         del self._pending[:len(take)]  # only now: wait_idle() watches pending
         return len(slots)
 
@@ -237,6 +261,36 @@ class VisionCache:
         self.stream_track.reset()
         self._anchor = None
         self._pending.clear()
+        self._segment_start = None
+        self._person_key = self._person_face = None
+
+    def begin_segment(self, start: float, neutral: Optional[np.ndarray] = None,
+                      neutral_id: Optional[str] = None) -> int:
+        """An utterance started at ``start`` (a hint): restart the speculation there.
+
+        The running track is replayed over the cached detections of the frames stamped at or
+        after ``start`` that were already processed, in timestamp order (exactly what the
+        window track of a turn starting at ``start`` does), so the anchor becomes the first
+        speaker face at/after ``start`` and those crops are queued again; later frames continue
+        the same track as they arrive. ``neutral`` (3, S, S) float32: the registered neutral face
+        of the known person ``neutral_id``, encoded against instead of the anchor. Returns the
+        number of crops queued.
+        """
+        self.reset_stream()
+        self._segment_start = float(start)
+        if neutral is not None:
+            self._person_key, self._person_face = ("person", neutral_id), neutral
+        for ref in self.ring.window(float(start), np.inf):
+            s = ref.slot
+            if not self.has(ref) or self._status[s] != OK:
+                continue  # not reached yet (the worker speculates on it when it gets there)
+            k = self.stream_track.update(self._faces[s], int(self._width[s]))
+            if k is None:
+                continue
+            if self._crop_face[s] != k and not self._recrop(ref, int(k)):
+                continue
+            self._speculate(ref, int(k))
+        return len(self._pending)
 
     # --- per turn -----------------------------------------------------------------------
     def _segment_anchor_fits(self, first: tuple[FrameRef, int]) -> bool:
@@ -253,7 +307,9 @@ class VisionCache:
 
     def turn_faces(self, refs: list[FrameRef], max_frames: int, selection: str,
                    neutral: Optional[np.ndarray], neutral_id: Optional[str],
-                   tail_limit: Optional[int] = None, neutral_anchor: str = "window") -> TurnFaces:
+                   tail_limit: Optional[int] = None, neutral_anchor: str = "window",
+                   face_limit: Optional[int] = None,
+                   tail_limit_with_faces: Optional[int] = None) -> TurnFaces:
         """Face embeddings for the frames ``refs`` (one turn's window, sorted by timestamp).
 
         neutral: a registered neutral face (3, S, S) float32 of the known person (neutral_id), or
@@ -266,9 +322,24 @@ class VisionCache:
         tail_limit: at most this many not-yet-processed frames are processed now (spread
         uniformly; the others are marked strided), bounding the turn's latency when the worker
         has fallen behind. None: all of them.
+        tail_limit_with_faces: the same bound when the frames already processed hold a speaker
+        face (the turn has streamed faces: the last frames are the least needed); None:
+        tail_limit applies either way.
+        face_limit: when more than this many of the selected faces (``selection`` applied first,
+        as in training) need (re)encoding now (no reusable speculative embedding: the neutral
+        face differs from the worker's anchor, or the tail was long), only a uniform subset of
+        ``face_limit`` of them is encoded and used (the first face, the neutral, always kept;
+        faces already encoded are kept too); the others count as skipped and a note says so.
+        None: no limit.
+        Counting: ``frames_skipped`` = strided + faces not selected (max_frames, face_limit);
+        ``frames_failed`` = undecodable, overwritten before processing, or uncroppable.
         """
         notes: list[str] = []
         todo = [ref for ref in refs if not self.has(ref)]
+        if todo and tail_limit_with_faces is not None and any(
+                self.has(r) and self._status[r.slot] == OK and self._crop_face[r.slot] >= 0 for r in refs):
+            tail_limit = (tail_limit_with_faces if tail_limit is None
+                          else min(tail_limit, tail_limit_with_faces))
         if tail_limit is not None and len(todo) > tail_limit:
             keep = set(select_frames(len(todo), tail_limit, "uniform"))
             for i, ref in enumerate(todo):
@@ -282,16 +353,19 @@ class VisionCache:
         # in the same pass (one decode each).
         track = SpeakerTrack(self.track_options)
         seq: list[tuple[FrameRef, int]] = []
-        bad = 0
+        strided = failed = 0
         for ref in refs:
             s = ref.slot
             if ref.index in todo_index:
                 status, k = self.process(ref, speculative=False, track=track)
                 if status != OK:
-                    bad += 1
+                    failed += 1
                     continue
+            elif self.has(ref) and self._status[s] == STRIDED:
+                strided += 1
+                continue
             elif not self.has(ref) or self._status[s] != OK:
-                bad += 1
+                failed += 1
                 continue
             else:
                 k = track.update(self._faces[s], int(self._width[s]))
@@ -300,32 +374,54 @@ class VisionCache:
         if track.switches:
             notes.append(f"speaker track re-acquired {track.switches} time(s) in the window")
         keep = [seq[i] for i in select_frames(len(seq), max_frames, selection)]
+        if keep and face_limit is not None:
+            neutral_key, _ = self._neutral_for(keep[0], neutral, neutral_id, neutral_anchor)
+            need = [i for i, (ref, k) in enumerate(keep)
+                    if self._crop_face[ref.slot] != k or self._emb_key[ref.slot] != self._key(neutral_key, k)]
+            if len(need) > face_limit:
+                # faces already encoded cost nothing and stay; of the others a uniform subset
+                # (the first face, when among them, stays: it is the neutral)
+                chosen = {need[j] for j in select_frames(len(need), face_limit, "uniform")}
+                dropped = set(need) - chosen
+                keep = [f for i, f in enumerate(keep) if i not in dropped]
+                notes.append(f"{len(need)} faces needed encoding at the turn's end (> tail_max_faces "
+                             f"{face_limit}): {len(chosen)} of them, spread over the turn, were used")
         # crops of the window track's faces (the worker may have cropped another face)
         usable: list[tuple[FrameRef, int]] = []
         for ref, k in keep:
             if self._crop_face[ref.slot] == k or self._recrop(ref, k):
                 usable.append((ref, k))
-        lost = len(keep) - len(usable)
+        failed += len(keep) - len(usable)
+        skipped = strided + len(seq) - len(keep)
         if not usable:
             d = self.encoder.dim
-            return TurnFaces(np.zeros((0, d), np.float32), len(refs), 0, bad + len(seq) - len(keep) + lost,
-                             tail, 0, 0, notes)
+            return TurnFaces(np.zeros((0, d), np.float32), len(refs), len(seq), skipped, tail, 0, 0,
+                             notes, failed)
+        neutral_key, note = self._neutral_for(usable[0], neutral, neutral_id, neutral_anchor)
+        if note:
+            notes.append(note)
         if neutral is not None:
-            neutral_key: Hashable = ("person", neutral_id)
             neutral_face = neutral
-        elif neutral_anchor == "segment" and self._segment_anchor_fits(usable[0]):
-            neutral_key, neutral_face = self._anchor, self._anchor_face
-            notes.append("neutral face: the speaker's first face since the previous turn (segment)")
+        elif note:  # the segment anchor
+            neutral_face = self._anchor_face
         else:
-            first, k0 = usable[0]
-            neutral_key = (first.index, k0)
             neutral_face = self._one[0]
-            self._preprocess_slot(first.slot, neutral_face)
+            self._preprocess_slot(usable[0][0].slot, neutral_face)
         keys = [self._key(neutral_key, k) for _, k in usable]
         missing = [(ref.slot, key) for (ref, _), key in zip(usable, keys) if self._emb_key[ref.slot] != key]
         if missing:
             self._encode_slots([m[0] for m in missing], [m[1] for m in missing], neutral_face)
         emb = np.stack([self._emb[ref.slot] for ref, _ in usable]).astype(np.float32, copy=False)
-        skipped = bad + (len(seq) - len(keep)) + lost
         return TurnFaces(emb, len(refs), len(seq), skipped, tail, len(missing),
-                         len(usable) - len(missing), notes)
+                         len(usable) - len(missing), notes, failed)
+
+    def _neutral_for(self, first: tuple[FrameRef, int], neutral: Optional[np.ndarray],
+                     neutral_id: Optional[str], neutral_anchor: str) -> tuple[Hashable, str]:
+        """The key of the neutral face for a sequence starting with ``first`` (and a note when
+        the segment anchor is used)."""
+        if neutral is not None:
+            return ("person", neutral_id), ""
+        if neutral_anchor == "segment" and self._segment_anchor_fits(first):
+            return self._anchor, "neutral face: the speaker's first face since the previous turn (segment)"
+        ref, k = first
+        return (ref.index, k), ""

@@ -26,6 +26,10 @@ class EngineLike(Protocol):
                 person_id: Optional[str] = None) -> TurnResult:
         """Answer one turn; raises TurnError for an invalid turn."""
 
+    def begin_utterance(self, start: float, person_id: Optional[str] = None) -> None:
+        """A human utterance started at ``start`` (a hint; cheap, never blocks on inference).
+        Called from the socket thread. Optional for engines: the server skips it when absent."""
+
     def reset(self) -> None:
         """Start a new dialogue."""
 

@@ -1,5 +1,6 @@
 """Message handling of the native protocol (docs/PROTOCOL.md): frames from the PULL socket, and
-describe / stats (answered at once) and turn / reset (queued, answered in order) from the ROUTER."""
+describe / stats / utterance_start (answered at once) and turn / reset (queued, answered in
+order) from the ROUTER."""
 
 from __future__ import annotations
 
@@ -77,6 +78,17 @@ class NativeHandler:
             fallback = P.Error(P.ERR_INTERNAL, "turn failed", msg.id).to_frames()
             self._worker.submit(envelope, lambda t0, m=msg: self._run_turn(m, t0), fallback, received)
             return None
+        if isinstance(msg, P.UtteranceStart):
+            # at once, on this thread: the hint must reach the worker while earlier turns infer
+            # (the engine only records it)
+            begin = getattr(self._engine, "begin_utterance", None)
+            if begin is not None:
+                try:
+                    begin(msg.stamp, person_id=msg.person_id)
+                except TurnError as exc:
+                    self._stats.error(P.ERR_BAD_FIELD)
+                    return envelope + P.Error(P.ERR_BAD_FIELD, str(exc), msg.id).to_frames()
+            return envelope + P.UtteranceStarted(msg.id).to_frames()
         if isinstance(msg, P.Reset):
             fallback = P.Error(P.ERR_INTERNAL, "reset failed", msg.id).to_frames()
             self._worker.submit(envelope, lambda t0, m=msg: self._run_reset(m), fallback, received)
@@ -128,4 +140,5 @@ def reply_from_result(turn_id: int, result: TurnResult, queue_ms: float,
         frames_in_window=int(result.frames_in_window), frames_skipped=int(result.frames_skipped),
         from_robot=bool(result.from_robot), bundle_version=result.bundle_version,
         untrained_components=list(result.untrained_components), timings=timings,
-        notes=list(result.notes), emotion=result.emotion, expression=result.expression)
+        notes=list(result.notes), emotion=result.emotion, expression=result.expression,
+        frames_failed=int(getattr(result, "frames_failed", 0)))

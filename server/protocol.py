@@ -213,6 +213,31 @@ class TurnReply(Message):
     notes: list[str] = field(default_factory=list)
     emotion: Optional[str] = None
     expression: Optional[str] = None
+    frames_failed: Optional[int] = None  # window frames unusable (corrupt, overwritten); additive
+
+
+@dataclass
+class UtteranceStart(Message):
+    """A human utterance started at ``stamp`` (the robot's VAD/ASR; same clock as frame stamps):
+    a hint that lets the server encode the utterance's faces as they stream in. Answered at once
+    with UtteranceStarted (never queued behind turns). Optional: without it results are the same
+    up to the tail bounds; the turn that ends the utterance still carries its own start."""
+
+    TYPE: ClassVar[str] = "utterance_start"
+    id: int
+    stamp: float
+    speaker: Optional[str] = None
+    person_id: Optional[str] = None
+
+    def validate(self) -> None:
+        if self.id < 0:
+            raise MessageError(ERR_BAD_FIELD, f"id {self.id} < 0")
+
+
+@dataclass
+class UtteranceStarted(Message):
+    TYPE: ClassVar[str] = "utterance_started"
+    id: int = 0
 
 
 @dataclass
@@ -270,8 +295,9 @@ class Error(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.TYPE: cls for cls in (Frame, Describe, Info, Turn, TurnReply, Reset, ResetDone,
-                              StatsRequest, Stats, Error)}
-REQUEST_TYPES: tuple[str, ...] = (Describe.TYPE, Turn.TYPE, Reset.TYPE, StatsRequest.TYPE)
+                              StatsRequest, Stats, Error, UtteranceStart, UtteranceStarted)}
+REQUEST_TYPES: tuple[str, ...] = (Describe.TYPE, Turn.TYPE, Reset.TYPE, StatsRequest.TYPE,
+                                  UtteranceStart.TYPE)
 
 
 # --- decoding ---------------------------------------------------------------------------------
@@ -413,5 +439,5 @@ __all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE_BYTES", "MAX_HEADER_BYTES", "MAX_TEX
            "ZMQ_MAXMSGSIZE", "ZMQ_MAXMSGSIZE_FACTOR", "ERROR_CODES", "ERR_BAD_PARTS", "ERR_OVERSIZED",
            "ERR_BAD_ENCODING", "ERR_BAD_JSON", "ERR_BAD_VERSION", "ERR_UNKNOWN_TYPE", "ERR_BAD_FIELD",
            "ERR_BAD_FRAME", "ERR_BAD_TURN", "ERR_INTERNAL", "MessageError", "Message", "Frame",
-           "Describe", "Info", "Turn", "TurnReply", "Reset", "ResetDone", "StatsRequest", "Stats",
+           "Describe", "Info", "Turn", "TurnReply", "UtteranceStart", "UtteranceStarted", "Reset", "ResetDone", "StatsRequest", "Stats",
            "Error", "MESSAGE_TYPES", "REQUEST_TYPES", "decode", "parse_header", "split_envelope"]

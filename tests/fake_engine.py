@@ -35,7 +35,7 @@ class FakeStats:
 
 @dataclass
 class Call:
-    kind: str  # "turn" | "reset"
+    kind: str  # "turn" | "reset" | "utterance_start" (speaker holds its person_id)
     text: str = ""
     start: Optional[float] = None
     end: Optional[float] = None
@@ -115,6 +115,12 @@ class FakeEngine:
                           min(in_window, 100), in_window, max(0, in_window - 100), False,
                           self.bundle_version, self.untrained_components,
                           StageTimings(fusion_ms=total, total_ms=total))
+
+    def begin_utterance(self, start: float, person_id: Optional[str] = None) -> None:
+        if start != start:  # NaN: as the runtime Engine
+            raise TurnError("utterance start is not a finite number")
+        with self._lock:
+            self.calls.append(Call("utterance_start", start=start, speaker=person_id))
 
     def reset(self) -> None:
         with self._lock:

@@ -28,6 +28,12 @@ SAMPLES: list[P.Message] = [
     P.TurnReply(id=4, engine_turn=3, probabilities={}, used_faces=False, face_frames=0, frames_in_window=0,
                 frames_skipped=0, from_robot=True, bundle_version="b1", untrained_components=["fusion"],
                 timings={}),
+    P.TurnReply(id=5, engine_turn=4, probabilities={k: 1.0 / 7 for k in LABELS}, used_faces=True,
+                face_frames=4, frames_in_window=7, frames_skipped=2, from_robot=False, bundle_version="b1",
+                untrained_components=[], timings={}, frames_failed=1),
+    P.UtteranceStart(id=8, stamp=1717000003.2),
+    P.UtteranceStart(id=9, stamp=4.5, speaker="Ann", person_id="ann-01"),
+    P.UtteranceStarted(id=9),
     P.Reset(id=5), P.ResetDone(id=5), P.StatsRequest(id=6),
     P.Stats(id=6, uptime_s=3.5, frames_received=10, frames_dropped=1, frames_decoded=9, decode_errors=1,
             turns_served=2, turns_failed=0, turns_queued=0, errors={"bad_json": 1},
@@ -60,6 +66,13 @@ def test_turn_wire_bytes_are_as_documented() -> None:
                       '"from_robot":false}'.encode("utf-8")]
 
 
+def test_utterance_start_wire_bytes_are_as_documented() -> None:
+    frames = P.UtteranceStart(id=8, stamp=1717000003.2).to_frames()
+    assert frames == [b'{"type":"utterance_start","v":1,"id":8,"stamp":1717000003.2}']
+    assert P.UtteranceStarted(id=8).to_frames() == [b'{"type":"utterance_started","v":1,"id":8}']
+    assert P.UtteranceStart.TYPE in P.REQUEST_TYPES
+
+
 def test_unknown_header_keys_are_ignored() -> None:
     head = {"type": "reset", "v": 1, "id": 2, "future_field": [1, 2]}
     assert P.decode([json.dumps(head).encode()]) == P.Reset(id=2)
@@ -89,6 +102,9 @@ def _head(**fields: object) -> bytes:
     ([_head(type="reset", v=1, id=1), b"extra"], P.ERR_BAD_PARTS),
     ([_head(type="frame", v=1, seq=1, stamp=0.0)], P.ERR_BAD_PARTS),
     ([_head(type="turn", v=1, id=1, end=1.0)], P.ERR_BAD_FIELD),  # no text
+    ([_head(type="utterance_start", v=1, id=1)], P.ERR_BAD_FIELD),  # no stamp
+    ([_head(type="utterance_start", v=1, id=1, stamp="now")], P.ERR_BAD_FIELD),
+    ([_head(type="utterance_start", v=1, id=-1, stamp=1.0)], P.ERR_BAD_FIELD),
     ([_head(type="turn", v=1, id=1, text=5, end=1.0)], P.ERR_BAD_FIELD),
     ([_head(type="turn", v=1, id=1, text="a", end="soon")], P.ERR_BAD_FIELD),
     ([_head(type="turn", v=1, id=1, text="a", end=1.0, from_robot=1)], P.ERR_BAD_FIELD),

@@ -210,6 +210,11 @@ def test_robot_client_plays_a_script_against_the_server() -> None:
                       (PLAY_SEQUENCE, {"path": animation_for("disgust")})]
     assert report.frames_sent > 10 and engine.turn_calls()[1].context == ["Hello, how are you?"]
     assert engine.turn_calls()[2].context == []
+    # an utterance_start hint at each human turn's start, which the turn then carries
+    hints = [c.start for c in engine.calls if c.kind == "utterance_start"]
+    human = [c for c in engine.turn_calls() if not c.from_robot]
+    assert len(hints) == 2 and hints == [c.start for c in human]
+    assert all(c.end > c.start for c in human)
 
 
 def test_robot_cli_with_a_script(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

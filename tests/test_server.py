@@ -161,6 +161,23 @@ def test_pipelined_turns_and_reset_are_answered_in_order(server: Server, engine:
         ctx.term()
 
 
+def test_utterance_start_is_answered_at_once_and_forwarded(server: Server, engine: FakeEngine) -> None:
+    """The hint is not queued behind a turn in flight: its ack overtakes the turn's reply."""
+    engine.turn_delay_s = 0.3
+    ctx = zmq.Context()
+    sock = _dealer(server, ctx)
+    try:
+        sock.send_multipart(P.Turn(id=1, text="long story", end=1.0, duration=1.0).to_frames())
+        sock.send_multipart(P.UtteranceStart(id=2, stamp=1.5, person_id="ann").to_frames())
+        replies = [_recv(sock) for _ in range(2)]
+        assert [(type(r), r.id) for r in replies] == [(P.UtteranceStarted, 2), (P.TurnReply, 1)]
+        hints = [c for c in engine.calls if c.kind == "utterance_start"]
+        assert [(c.start, c.speaker) for c in hints] == [(1.5, "ann")]
+    finally:
+        sock.close()
+        ctx.term()
+
+
 def test_frames_keep_flowing_during_inference(server: Server, engine: FakeEngine, jpeg: bytes) -> None:
     engine.turn_delay_s = 1.0
     ctx = zmq.Context()
@@ -431,6 +448,7 @@ def test_serves_the_real_engine_on_a_stub_bundle(tmp_path: Path, jpeg: bytes) ->
             assert wait_for(lambda: eng.stats().frames_received == 6)
             robot = lk.turn("Hi, I am Ameca.", end=9.0, from_robot=True)
             assert robot.emotion is None
+            assert lk.utterance_start(9.9).id > 0  # the speech-start hint reaches the engine
             reply = lk.turn("I am so happy to see you", end=10.4, start=9.9)
             assert reply.emotion in reply.probabilities and len(reply.probabilities) == 7
             assert abs(sum(reply.probabilities.values()) - 1.0) < 1e-4
@@ -439,6 +457,7 @@ def test_serves_the_real_engine_on_a_stub_bundle(tmp_path: Path, jpeg: bytes) ->
             assert lk.reset().id > 0
             stats = lk.stats()
             assert stats.frames_received == 6 and stats.engine["frames_received"] == 6
+            assert stats.engine["utterance_hints"] == 1 and stats.engine["hints_used"] == 1
         finally:
             lk.close()
             srv.stop()

@@ -78,7 +78,7 @@ def test_mtcnn_int8_kept_or_rejected_consistently(mtcnn_bundle):
             f = spec.files["int8"]
             assert path.is_file() and f.quantization == "static-qdq" and f.precision == "int8"
             assert f.sha256 == sha256_file(path)
-            assert [g.metric for g in f.gates] == ["max_abs_diff", "box_iou_min", "box_iou_min"]
+            assert [g.metric for g in f.gates] == ["max_abs_diff", "latency_ratio", "box_iou_min", "box_iou_min"]
             assert all(g.passed for g in f.gates)
         else:
             assert spec.int8_status.startswith("rejected: ") and "threshold" in spec.int8_status
@@ -176,17 +176,13 @@ def test_face_encoder_export_gates_and_int8(face_bundle, face_inputs):
             want = model(torch.from_numpy(x)).numpy()
         got = sess.run(None, {"faces": x})[0]
         np.testing.assert_allclose(got, want, atol=1e-4)
-    # int8: kept with passing gates, or rejected with the file gone
-    path8 = folder / "face_encoder.int8.onnx"
-    if spec.int8_status == "kept":
-        f8 = spec.files["int8"]
-        assert path8.is_file() and f8.quantization == "static-qdq"
-        assert [g.metric for g in f8.gates] == ["cosine_min", "max_abs_diff", "deviation_over_spread"]
-        assert all(g.passed for g in f8.gates)
-        assert f8.size_bytes < f.size_bytes / 3
-    else:
-        assert spec.int8_status.startswith("rejected: ") and not path8.exists()
-        assert "int8" not in spec.files
+    # int8: a randomly initialised encoder maps every face to nearly the same unit vector (cosine
+    # > 0.999 between different faces), so int8 noise is as large as the signal: the relative
+    # gate must reject it (the cosine gate alone would pass it) and the file must be gone.
+    assert spec.int8_status.startswith("rejected: ")
+    assert "deviation_over_spread" in spec.int8_status and "cosine_min" not in spec.int8_status
+    assert "int8" not in spec.files and not (folder / "face_encoder.int8.onnx").exists()
+    assert f"calibrated on {len(face_inputs['calib'])} real face crops/deltas" in spec.notes
 
 
 def test_relative_deviation_gate():
