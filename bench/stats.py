@@ -8,7 +8,7 @@ from __future__ import annotations
 import gc
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
 import numpy as np
@@ -94,12 +94,3 @@ def time_calls(fn: Callable[[], object], plan: TimingPlan,
             gc.enable()
     return samples
 
-
-@dataclass
-class Samples:
-    """Named lists of samples collected during a run (e.g. per-stage server timings)."""
-
-    values: dict[str, list[float]] = field(default_factory=dict)
-
-    def add(self, name: str, value: float) -> None:
-        self.values.setdefault(name, []).append(float(value))

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import tempfile
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -25,9 +24,9 @@ import torch
 from torch import nn
 
 from ugotme.runtime.manifest import ROLE_TEXT, GateRecord, GraphSpec, graph_signature
-from ugotme.runtime.sessions import SessionOptions, make_session
 
 from .onnx_io import ExportError, cosine_gate, export_onnx, graph_file, max_abs_gate, require, run_onnx
+from .quantization import median_latency_ms
 
 log = logging.getLogger(__name__)
 
@@ -284,17 +283,10 @@ def _io_signature(model) -> tuple:
 def latency_ms(path: Path, *, vocab_size: int, pad_id: int, tokens: Sequence[int] = (64, 128, 256),
                threads: int = 2, repeats: int = 10, warmup: int = 2) -> dict[int, float]:
     """Median latency (ms) of one batch-1 run at each token count (explicit threads, spinning off)."""
-    sess = make_session(Path(path), SessionOptions(intra_op_threads=threads))
-    result = {}
-    for n in tokens:
-        ids, mask = random_batch(vocab_size, pad_id, batch=1, tokens=n)
-        feeds = {"input_ids": ids, "attention_mask": mask}
-        for _ in range(warmup):
-            sess.run(None, feeds)
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            sess.run(None, feeds)
-            times.append(time.perf_counter() - t0)
-        result[n] = float(np.median(times) * 1e3)
-    return result
+    return {n: median_latency_ms(path, _id_feeds(vocab_size, pad_id, n), threads, repeats, warmup)
+            for n in tokens}
+
+
+def _id_feeds(vocab_size: int, pad_id: int, tokens: int) -> dict[str, np.ndarray]:
+    ids, mask = random_batch(vocab_size, pad_id, batch=1, tokens=tokens)
+    return {"input_ids": ids, "attention_mask": mask}

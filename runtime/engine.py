@@ -122,9 +122,9 @@ class EngineOptions:
       rest counted as strided): bounds the turn latency when the worker lags.
     tail_max_frames_with_faces: the same bound when the frames the worker did process already
       hold a speaker face (default 0: the turn is answered with its streamed faces and the last
-      frames the worker had not reached are counted as strided; decoding and detecting them at
-      the end cost 60-100 ms a 720p frame on this host, and with "first" frame selection they
-      are the least needed). tail_max_frames then only applies to a turn with no streamed face.
+      frames the worker had not reached are counted as strided; decoding, detecting and encoding
+      them at the end took about 70-200 ms a 720p frame on this 2-core host at load 5-8, and
+      with "first" frame selection they are the least needed). tail_max_frames then only applies to a turn with no streamed face.
     tail_max_faces: with the worker on and vision_stride "auto", when more than this many of the
       turn's selected faces have no reusable speculative embedding (the turn began later than the
       face the worker anchored on and no begin_utterance hint said so, or the worker lagged),
@@ -139,6 +139,12 @@ class EngineOptions:
       hint is taken to start at the hint (one frame period at 25 FPS by default), so the worker's
       speculative encodings, anchored on the hint, are reused.
     worker: False runs all vision work at the end of each turn.
+    use_faces: "auto" (default) feeds the turn's face embeddings to the fusion only when the
+      bundle's face encoder is trained: an untrained (random) encoder carries no information and
+      a fusion head trained on transcripts alone never saw faces, so its answers would only get
+      worse; faces are still detected and counted, and every such reply says so in its notes.
+      "always" feeds them regardless (latency work with untrained bundles); "never" answers every
+      turn from text alone.
     neutral_anchor: "window" (default, as in training): the neutral face is the first face of the
       turn's own frames; the worker's speculative encodings are reused only when that face is the
       first one it saw after the previous turn, otherwise the turn's faces are encoded at its end
@@ -174,6 +180,7 @@ class EngineOptions:
     track_iou: float = 0.3
     track_max_lost: int = 12
     prompt: str = "deployment"  # "deployment" (no speaker names) | "training" (speaker names, as the paper evaluates)
+    use_faces: str = "auto"
 
     def __post_init__(self) -> None:
         if self.neutral_anchor not in ("window", "segment"):
@@ -195,6 +202,8 @@ class EngineOptions:
             raise ValueError(f"hint_tolerance must be a finite number >= 0, got {self.hint_tolerance}")
         if self.prompt not in ("deployment", "training"):
             raise ValueError(f"prompt {self.prompt!r} not in ('deployment', 'training')")
+        if self.use_faces not in ("auto", "always", "never"):
+            raise ValueError(f"use_faces {self.use_faces!r} not in ('auto', 'always', 'never')")
 
     def bundle_options(self) -> BundleOptions:
         vision = SessionOptions(intra_op_threads=self.vision_threads, allow_spinning=self.allow_spinning)
@@ -247,6 +256,11 @@ class Engine:
                                    NeutralNormaliser(m.face))
         self._detector = detector
         self._max_frames = min(options.max_frames or m.face.max_frames, m.fusion.max_frames)
+        self._faces_into_fusion = (options.use_faces == "always" or
+                                   (options.use_faces == "auto" and m.graphs[ROLE_FACE].trained))
+        if options.use_faces == "auto" and not self._faces_into_fusion:
+            log.warning("face encoder untrained: faces are detected but turns are answered from text "
+                        "alone (use_faces='always' overrides)")
         context_turns = options.context_turns if options.context_turns is not None else m.text.context_turns
         self._text_cfg = dataclasses.replace(m.text, context_turns=context_turns)
         self._context = DialogueContext(context_turns)
@@ -522,7 +536,8 @@ class Engine:
                 self._vision.reset_stream()
                 self._consume_hint(end)
                 timings.vision_tail_ms = (time.perf_counter() - t) * 1e3
-                probs = self._fuse(states, text_mask, faces.embeddings, timings)
+                fused = faces.embeddings if self._faces_into_fusion else faces.embeddings[:0]
+                probs = self._fuse(states, text_mask, fused, timings)
             finally:
                 self._vision_lock.release()
         finally:
@@ -532,6 +547,11 @@ class Engine:
             notes.append("no frames in the turn's time window: answered from text alone")
         elif len(faces.embeddings) == 0:
             notes.append("no speaker face in the turn's frames: answered from text alone")
+        elif not self._faces_into_fusion:
+            notes.append(f"{len(faces.embeddings)} speaker faces found but not used "
+                         f"(use_faces={self.options.use_faces!r}, face encoder "
+                         f"{'trained' if self.manifest.graphs[ROLE_FACE].trained else 'untrained'}): "
+                         "answered from text alone")
 
         t = time.perf_counter()
         emotion = LABELS[int(np.argmax(probs))]
@@ -550,8 +570,8 @@ class Engine:
         result.emotion = emotion
         result.probabilities = {lab: float(p) for lab, p in zip(LABELS, probs)}
         result.expression = expression
-        result.used_faces = len(faces.embeddings) > 0
-        result.face_frames = len(faces.embeddings)
+        result.used_faces = len(fused) > 0
+        result.face_frames = len(fused)
         result.frames_in_window = faces.frames_in_window
         result.frames_skipped = faces.frames_skipped
         result.frames_failed = faces.frames_failed

@@ -60,6 +60,8 @@ def blank_jpeg() -> bytes:
 
 
 def opts(**kw) -> EngineOptions:
+    # The stub bundles' face encoders are untrained: these tests exercise the face path anyway.
+    kw.setdefault("use_faces", "always")
     return EngineOptions(seed=0, **kw)
 
 
@@ -148,6 +150,22 @@ def test_faces_are_used_and_selected_by_timestamp(face_bundle, face_jpegs, blank
         assert not empty.used_faces and empty.frames_in_window == 4
         s = eng.stats()
         assert s.out_of_order_frames == 1 and s.faces_found >= 7
+
+
+def test_untrained_face_encoder_faces_found_but_not_fused(face_bundle, face_jpegs):
+    """use_faces="auto" with an untrained face encoder: same answer as text alone, and it says so."""
+    answers = {}
+    for mode in ("auto", "never", "always"):
+        with Engine.from_bundle(face_bundle, opts(vision_stride="off", use_faces=mode)) as eng:
+            for i, data in enumerate(face_jpegs):
+                eng.push_frame(data, i / FPS, i)
+            answers[mode] = eng.on_turn("look at me", 0.0, 0.5)
+    auto, never, always = answers["auto"], answers["never"], answers["always"]
+    assert not auto.used_faces and auto.face_frames == 0
+    assert any("not used" in n and "untrained" in n for n in auto.notes)
+    assert auto.probabilities == pytest.approx(never.probabilities, abs=1e-6)
+    assert always.used_faces and always.face_frames == len(face_jpegs)
+    assert always.probabilities != pytest.approx(auto.probabilities, abs=1e-6)
 
 
 def test_max_frames_and_uniform_selection(face_bundle, face_jpegs):
