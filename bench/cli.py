@@ -47,6 +47,7 @@ class BenchOptions:
     server_log: Optional[Path] = None
     baseline_turns: Optional[int] = None
     exact_view: bool = False
+    use_faces: str = "always"
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -89,6 +90,10 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--exact-view", action="store_true",
                    help="for each dynamic-padding bundle also run the end-to-end stream on an exact-padding "
                         "view of it (256 tokens, 100 face slots: the reference-exact mode's cost, same graphs)")
+    p.add_argument("--use-faces", default="always", choices=["auto", "always", "never"],
+                   help="the server's EngineOptions.use_faces (default always: the whole face path runs and "
+                        "feeds the fusion even with an untrained face encoder, so the latency is the full "
+                        "path's; auto answers untrained bundles from text alone)")
     p.add_argument("--meld-dir", type=Path, default=None,
                    help="MELD csv folder for real dialogue text (default $UGOTME_MELD_DIR or ../shared/data/meld)")
     p.add_argument("--server-log", type=Path, default=None, help="append the server process's log here")
@@ -106,6 +111,7 @@ def _run_cli(args: argparse.Namespace) -> int:
                             turn_seconds=args.turn_seconds, precision=args.precision,
                             meld_dir=args.meld_dir, server_log=args.server_log,
                             baseline_turns=args.baseline_turns, exact_view=args.exact_view,
+                            use_faces=args.use_faces,
                             extra_meta={"argv": list(sys.argv)})
     except ValueError as exc:
         log.error("%s", exc)
@@ -143,10 +149,10 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
         turns=opts.turns if opts.turns is not None else (3 if opts.quick else 20),
         warmup_turns=1 if opts.quick else 2, idle_seconds=2.0 if opts.quick else 8.0,
         turn_seconds=opts.turn_seconds, soak_minutes=opts.soak_minutes, precision=opts.precision,
-        distinct_frames=10 if opts.quick else 50)
+        use_faces=opts.use_faces, distinct_frames=10 if opts.quick else 50)
     # No warm-up turn: the torch stage rows ran the same models just before; each turn is ~30 s.
-    baseline_plan = TimingPlan(warmup=0, runs=opts.baseline_turns or (1 if opts.quick else 2), min_runs=1,
-                               max_seconds=0.0)
+    baseline_runs = opts.baseline_turns or (1 if opts.quick else 2)
+    baseline_plan = TimingPlan(warmup=0, runs=baseline_runs, min_runs=baseline_runs, max_seconds=0.0)
     baseline_frames = 5 if opts.quick else 100
     meta: dict[str, Any] = {
         "machine": machine_info(), "versions": versions(), "quick": opts.quick,
@@ -158,7 +164,7 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
                                   for k, v in dataclasses.asdict(EngineOptions()).items()},
         "stream": {"fps": stream_opts.fps, "size": f"{stream_opts.width}x{stream_opts.height}",
                    "turn_seconds": stream_opts.turn_seconds, "turns": stream_opts.turns,
-                   "precision": stream_opts.precision},
+                   "precision": stream_opts.precision, "use_faces": stream_opts.use_faces},
         "bundles": {}, "load_average_start": list(load_average())}
     rows = []
     for bundle in opts.bundles:

@@ -25,6 +25,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "int8"])
     parser.add_argument("--turn-threads", type=int, default=2)
     parser.add_argument("--vision-threads", type=int, default=1)
+    parser.add_argument("--use-faces", default="always", choices=["auto", "always", "never"],
+                        help="EngineOptions.use_faces; 'always' so untrained bundles still run the whole "
+                             "face path into the fusion (latency work)")
     parser.add_argument("--log-level", default="WARNING")
     args = parser.parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
@@ -37,7 +40,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     engine = Engine.from_bundle(args.bundle, EngineOptions(precision=args.precision,
                                                            turn_threads=args.turn_threads,
-                                                           vision_threads=args.vision_threads))
+                                                           vision_threads=args.vision_threads,
+                                                           use_faces=args.use_faces))
     server = Server(engine, ServerOptions(host="127.0.0.1", frame_port=0, turn_port=0)).start()
     try:
         threads = {t.name: t.native_id for t in threading.enumerate() if t.native_id is not None}

@@ -58,6 +58,7 @@ class StreamOptions:
     soak_minutes: float = 0.0
     rss_every_s: float = 5.0
     precision: str = "auto"
+    use_faces: str = "always"  # EngineOptions.use_faces of the server: the face path runs even untrained
     start_timeout_s: float = 600.0
     turn_timeout_s: float = 60.0
 
@@ -66,8 +67,9 @@ class ServerProcess:
     """``python -m ugotme.bench.server_process`` as a child process (see the module docstring)."""
 
     def __init__(self, bundle: Path, precision: str, log_file: Optional[Path] = None,
-                 start_timeout_s: float = 600.0) -> None:
-        cmd = [sys.executable, "-m", "ugotme.bench.server_process", str(bundle), "--precision", precision]
+                 start_timeout_s: float = 600.0, use_faces: str = "always") -> None:
+        cmd = [sys.executable, "-m", "ugotme.bench.server_process", str(bundle), "--precision", precision,
+               "--use-faces", use_faces]
         self._own_log = log_file is None
         if log_file is None:
             fd, name = tempfile.mkstemp(prefix="ugotme-bench-server-", suffix=".log")
@@ -215,12 +217,13 @@ def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOpti
 
     frames = jpeg_frames(options.width, options.height, options.distinct_frames)
     size = f"{options.width}x{options.height}"
-    raw: dict[str, Any] = {"bundle": str(bundle), "precision": options.precision, "frame_size": size,
+    raw: dict[str, Any] = {"bundle": str(bundle), "precision": options.precision,
+                           "use_faces": options.use_faces, "frame_size": size,
                            "fps": options.fps, "turn_seconds": options.turn_seconds,
                            "jpeg_bytes_mean": sum(map(len, frames)) / len(frames)}
     rows: list[Row] = []
     t_start = time.monotonic()
-    with ServerProcess(bundle, options.precision, log_file, options.start_timeout_s) as server:
+    with ServerProcess(bundle, options.precision, log_file, options.start_timeout_s, options.use_faces) as server:
         raw["server_start_s"] = time.monotonic() - t_start
         raw["rss_after_start_mb"] = rss_mb(server.pid)
         proc = psutil.Process(server.pid)

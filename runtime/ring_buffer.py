@@ -3,8 +3,10 @@
 One writer thread (the frame receiver) pushes; readers (the vision worker, the turn path) select
 frames by acquisition timestamp and read them as zero-copy ``memoryview`` slices of the slot.
 
-* Storage is one ``(capacity, max_bytes_per_slot)`` uint8 array allocated once (``np.zeros``:
-  the OS maps pages lazily, so only the bytes frames really use become resident). A push copies the
+* Storage is one ``(capacity, max_bytes_per_slot)`` uint8 array allocated once over an anonymous
+  ``mmap`` with 4 KiB pages: only the bytes frames really use become resident (measured: +45 MB for
+  640 720p JPEGs). A plain ``np.zeros`` of this size is backed by transparent huge pages here, so
+  each 2 MiB page a 70 KB frame touches became resident (the whole 671 MB ring). A push copies the
   frame once into its slot and writes the metadata into preallocated arrays: no per-frame
   allocation in steady state.
 * The oldest slot is overwritten when the ring is full. Every push gets an increasing ``index``;
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
+import mmap
 import threading
 from dataclasses import dataclass
 from typing import Optional, Union
@@ -65,7 +68,11 @@ class FrameRing:
             raise ValueError(f"capacity {capacity} and max_bytes_per_slot {max_bytes_per_slot} must be >= 1")
         self.capacity = int(capacity)
         self.max_bytes_per_slot = int(max_bytes_per_slot)
-        self._store = np.zeros((self.capacity, self.max_bytes_per_slot), dtype=np.uint8)
+        self._mmap = mmap.mmap(-1, self.capacity * self.max_bytes_per_slot)
+        if hasattr(mmap, "MADV_NOHUGEPAGE"):  # keep residency to the pages frames really touch
+            self._mmap.madvise(mmap.MADV_NOHUGEPAGE)
+        self._store = np.frombuffer(self._mmap, dtype=np.uint8).reshape(
+            self.capacity, self.max_bytes_per_slot)
         self._flat = memoryview(self._store.reshape(-1))
         self._ts = np.zeros(self.capacity, dtype=np.float64)
         self._seq = np.zeros(self.capacity, dtype=np.int64)
