@@ -181,7 +181,7 @@ class FacePreprocess:
     """How a detected face becomes a face-encoder input (training, export and runtime alike)."""
 
     crop_size: int = 160
-    margin: int = 0  # pixels added around the box before cropping (facenet default 0)
+    margin: int = 0  # margin in pixels of the output crop, as facenet-pytorch extract_face (default 0)
     interpolation: str = "area"  # cv2 resize of the box crop
     channel_order: str = "RGB"
     pixel_offset: float = 127.5
