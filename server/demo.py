@@ -141,7 +141,11 @@ def _print_turn(o: TurnOutcome, out: TextIO) -> None:
     elif isinstance(o.reply, P.TurnReply):
         r = o.reply
         p = r.probabilities.get(r.emotion or "", 0.0)
-        faces = f"{r.face_frames} face frames of {r.frames_in_window}" if r.used_faces else "no face: text only"
+        if r.used_faces:
+            faces = f"{r.face_frames} face frames of {r.frames_in_window}"
+        else:  # say why: no face found, or faces found but not fused (untrained face encoder)
+            unused = next((n for n in r.notes if "not used" in n), "")
+            faces = f"text only ({unused.split(':')[0]})" if unused else "no face: text only"
         anim = (r.expression or "-").rsplit("/", 1)[-1]
         tm = r.timings
         vision = tm.get("vision_wait_ms", 0.0) + tm.get("vision_tail_ms", 0.0)
