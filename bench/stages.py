@@ -16,7 +16,7 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 import onnxruntime as ort
 
-from ..runtime.active_speaker import choose_active
+from ..runtime.active_speaker import TrackOptions
 from ..runtime.bundle import check_graph
 from ..runtime.face_encoder import FaceEncoder
 from ..runtime.face_preprocess import FacePreprocessor, NeutralNormaliser
@@ -24,11 +24,14 @@ from ..runtime.fusion import Fusion, pad_faces
 from ..runtime.jpeg import decode_frame
 from ..runtime.manifest import (ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET, ROLE_RNET, ROLE_TEXT,
                                 Manifest)
+from ..runtime.engine import EngineOptions
 from ..runtime.mtcnn import DetectorOptions, FaceDetector
 from ..runtime.policy import ExpressionPolicy
+from ..runtime.ring_buffer import FrameRing
 from ..runtime.sessions import SessionOptions, make_session
 from ..runtime.text import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch
 from ..runtime.text_encoder import TextEncoder
+from ..runtime.vision import VisionCache
 from .dialogue import DialogueText, tokens_of_length
 from .frames import SIZES, jpeg_frames
 from .report import Row, latency_row
@@ -174,7 +177,7 @@ class OrtStages:
                                   [s / b for s in samples], self.label,
                                   f"batch of {b} real face deltas; ms per face", batch=b)
         self.release(ROLE_FACE)
-        yield self.vision_per_frame_row(inputs)
+        yield from self.vision_per_frame_rows(inputs)
 
         for precision in self.precisions(ROLE_TEXT):
             enc_t = TextEncoder(self.session(ROLE_TEXT, precision), m.graphs[ROLE_TEXT])
@@ -188,41 +191,48 @@ class OrtStages:
                                   "batch 1, real text", tokens=t)
         yield from self._turn_path_rows(inputs)
 
-    def vision_per_frame_row(self, inputs: StageInputs, batch: int = 8) -> Row:
-        """The vision worker's work per 1280x720 frame as the engine does it, on ONE thread:
-        decode, cascade at ``detect_max_side`` 640 (auto precision), active face (x-centred,
-        confident), crop, neutral delta, face encoder (auto precision) in batches of ``batch``.
-        25 FPS needs <= 40 ms per frame on the worker's one core."""
+    def vision_per_frame_rows(self, inputs: StageInputs, batch: int = 8) -> Iterator[Row]:
+        """The vision worker's work per 1280x720 frame, run by the worker's own code
+        (``VisionCache.process`` + ``flush_speculative`` over a frame ring) on ONE thread:
+        decode, cascade at ``detect_max_side`` 640 (auto precision), speaker track, crop, neutral
+        delta, face encoder (auto precision) in batches of ``batch``; once with every frame
+        detected whole, once with the engine's focus detection (``focus_every``). 25 FPS needs
+        <= 40 ms per frame on the worker's one core."""
         one = OrtStages(self.path, self.label, StageOptions(threads=1, plan=self.options.plan))
         det = one.detector("auto", ENGINE_DETECT_MAX_SIDE)
         m = self.manifest
         face_prec = "int8" if "int8" in self.precisions(ROLE_FACE) else "fp32"
         enc = FaceEncoder(one.session(ROLE_FACE, face_prec), m.graphs[ROLE_FACE], max_batch=batch)
-        pre = FacePreprocessor(m.face)
         frames = inputs.jpegs["1280x720"]
-        out = np.empty((batch, *pre.shape), np.float32)
-        state = {"i": 0}
+        every = EngineOptions().focus_every
+        for focus in (0, every):
+            ring = FrameRing(capacity=4 * batch)
+            cache = VisionCache(ring, det, FacePreprocessor(m.face), enc, TrackOptions.from_config(m.face),
+                                NeutralNormaliser(m.face), focus_every=focus)
+            state = {"i": 0}
 
-        def group() -> None:
-            norm = NeutralNormaliser(m.face)
-            for k in range(batch):
-                frame = decode_frame(frames[state["i"] % len(frames)], "jpeg")
-                state["i"] += 1
-                faces = det.detect(frame.image, frame.channel_order)
-                pick = choose_active(faces, frame.width, min_confidence=m.face.min_confidence,
-                                     min_size=m.face.min_size)
-                if pick is None:
-                    raise RuntimeError("no active face in a benchmark frame")
-                pre.preprocess(frame.image, faces[pick].box, frame.channel_order, out=out[k])
-            enc.encode(norm.apply(out, out=out))
+            def group() -> None:
+                for _ in range(batch):
+                    i = state["i"]
+                    state["i"] += 1
+                    ring.push(frames[i % len(frames)], i / 25.0, i)
+                    refs, _ = ring.refs_since(i)
+                    status, pick = cache.process(refs[0], speculative=True)
+                    if pick is None:
+                        raise RuntimeError("no speaker face in a benchmark frame")
+                cache.flush_speculative()
 
-        plan = self.options.plan
-        samples = time_calls(group, TimingPlan(plan.warmup, max(plan.min_runs, plan.runs // 4), plan.min_runs,
-                                               plan.max_seconds))
-        return latency_row("vision worker per frame (engine setting, 1 thread)", "stage",
-                           [s / batch for s in samples], self.label,
-                           f"decode + MTCNN at {ENGINE_DETECT_MAX_SIDE} px (auto precision) + active face + crop + "
-                           f"{face_prec} face encoder in batches of {batch}; 25 FPS needs <= 40 ms", batch=batch)
+            plan = self.options.plan
+            samples = time_calls(group, TimingPlan(plan.warmup, max(plan.min_runs, plan.runs // 4),
+                                                   plan.min_runs, plan.max_seconds))
+            focused = cache.counters.frames_focused / max(1, state["i"])
+            how = (f"focus: speaker region, whole frame every {focus}th ({focused:.0%} focused)" if focus
+                   else "every frame detected whole")
+            yield latency_row(f"vision worker per frame, {'focus' if focus else 'whole frames'} (1 thread)",
+                              "stage", [s / batch for s in samples], self.label,
+                              f"decode + MTCNN at {ENGINE_DETECT_MAX_SIDE} px (auto precision), {how} + track + "
+                              f"crop + {face_prec} face encoder in batches of {batch}; 25 FPS needs <= 40 ms",
+                              batch=batch, focus_every=focus)
 
     def _turn_path_rows(self, inputs: StageInputs) -> Iterator[Row]:
         plan = self.options.plan

@@ -85,15 +85,25 @@ def check_graph(role: str, spec: GraphSpec, session: ort.InferenceSession) -> No
         raise ManifestError(f"graph {role} does not match the manifest: " + "; ".join(diffs))
 
 
-def open_bundle(path: Path, options: Optional[BundleOptions] = None) -> Bundle:
+def open_bundle(path: Path, options: Optional[BundleOptions] = None,
+                skip_roles: Sequence[str] = ()) -> Bundle:
+    """Open a bundle folder: the manifest validated, every file's sha256 checked (the whole
+    bundle, whatever is loaded), one checked session per graph role except ``skip_roles`` (e.g.
+    an engine that will not use its face encoder does not load it)."""
     options = options or BundleOptions()
     path = Path(path)
     manifest = Manifest.load(path)
+    unknown = [r for r in skip_roles if r not in GRAPH_ROLES]
+    if unknown:
+        raise ManifestError(f"unknown graph roles {unknown}; known: {GRAPH_ROLES}")
     if options.verify_hashes:
         verify_hashes(manifest, path)
     sessions: dict[str, ort.InferenceSession] = {}
     chosen: dict[str, GraphFile] = {}
     for role in GRAPH_ROLES:
+        if role in skip_roles:
+            log.info("not loaded: %s (not used)", role)
+            continue
         spec = manifest.graphs[role]
         gf = choose_file(role, spec, options.precision)
         try:

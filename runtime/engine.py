@@ -30,7 +30,10 @@ speaker face it saw after the previous turn, which is right when the person star
 once. ``begin_utterance(start)`` (the robot's VAD knows when speech began; the native protocol's
 ``utterance_start``) re-anchors the speculation on the first speaker face at/after ``start``; a
 turn whose start is within ``hint_tolerance`` of it is taken to start there, so every streamed
-embedding is reused and the result equals the no-worker path for the same frames. Without a hint,
+embedding is reused and the result equals the no-worker path for the same frames. Every turn's
+end is an implicit hint too (a follow-on utterance usually starts as the previous turn ends): the
+worker anchors on the first face stamped at/after it, and a turn starting within
+``hint_tolerance`` of it is taken to start there (``follow_on_turns``; a note says so). Without a hint,
 a turn that began later than the worker's anchor needs its faces encoded again at its end: then at
 most ``tail_max_faces`` of those faces, spread uniformly over the turn (first face kept as the
 neutral), are encoded and used, the rest counted in ``frames_skipped``, with a note.
@@ -139,6 +142,18 @@ class EngineOptions:
       hint is taken to start at the hint (one frame period at 25 FPS by default), so the worker's
       speculative encodings, anchored on the hint, are reused.
     worker: False runs all vision work at the end of each turn.
+    warm_up: run the text encoder and fusion once at their largest shapes (the bundle's token
+      limit, max_frames face slots) and the face encoder at its batch size before the worker
+      starts: onnxruntime sizes its memory arenas now, so the first turn is not slower than the
+      others and the resident size does not creep up later as longer prompts arrive.
+    focus_every: the worker's focus detection (vision.py): while it tracks the speaker, MTCNN
+      runs only in a region three face widths wide around the speaker's box, and on the whole
+      frame every focus_every-th processed frame (and whenever no speaker is tracked), so a new
+      face is seen within that many frames. Measured on this 2-core host (one thread, 1280x720
+      scene with three faces): the whole-frame cascade at 640 px about 50 ms, the focused one
+      about 5 ms. 0 or 1: every frame is detected whole. Turn-end and no-worker processing always
+      detect whole frames, so with focus on the worker's face boxes can differ from the
+      no-worker path's by the detection scale (tests that compare the two set it to 0).
     use_faces: "auto" (default) feeds the turn's face embeddings to the fusion only when the
       bundle's face encoder is trained: an untrained (random) encoder carries no information and
       a fusion head trained on transcripts alone never saw faces, so its answers would only get
@@ -177,6 +192,8 @@ class EngineOptions:
     neutral_anchor: str = "window"
     encode_batch: int = 4
     worker: bool = True
+    focus_every: int = 5
+    warm_up: bool = True
     track_iou: float = 0.3
     track_max_lost: int = 12
     prompt: str = "deployment"  # "deployment" (no speaker names) | "training" (speaker names, as the paper evaluates)
@@ -191,6 +208,8 @@ class EngineOptions:
             raise ValueError(f"vision_stride {self.vision_stride!r} not in ('auto', 'off')")
         if self.max_frames is not None and self.max_frames < 1:
             raise ValueError(f"max_frames must be >= 1, got {self.max_frames}")
+        if isinstance(self.focus_every, bool) or not isinstance(self.focus_every, int) or self.focus_every < 0:
+            raise ValueError(f"focus_every must be an int >= 0, got {self.focus_every!r}")
         if self.stride_backlog < 1 or self.encode_batch < 1 or self.tail_max_frames < 0:
             raise ValueError("stride_backlog and encode_batch must be >= 1, tail_max_frames >= 0")
         if self.tail_max_frames_with_faces < 0:
@@ -222,18 +241,26 @@ class EngineStats:
     decode_errors: int = 0  # corrupt or truncated JPEG found by the worker / tail
     frames_dropped: int = 0  # overwritten in the ring before they were processed
     frames_strided: int = 0  # skipped by the worker under load
+    frames_focused: int = 0  # detected by the worker in the speaker's region only (focus_every)
     out_of_order_frames: int = 0
     faces_found: int = 0  # processed frames with a confident face
     turns: int = 0  # answered turns, human and robot
     robot_turns: int = 0
     turn_errors: int = 0  # turns refused with TurnError
     frames_tail: int = 0  # frames processed at the end of a turn rather than streamed
+    faces_encoded_stream: int = 0  # faces the worker encoded while streaming (speculatively)
     faces_encoded_tail: int = 0
     faces_reused: int = 0  # speculative worker encodings reused by a turn
     utterance_hints: int = 0  # begin_utterance calls
     hints_used: int = 0  # human turns whose start matched the latest hint
+    follow_on_turns: int = 0  # human turns whose start matched the previous turn's end
     worker_running: bool = False
     untrained_components: list[str] = field(default_factory=list)
+
+
+def faces_fused(use_faces: str, manifest: Manifest) -> bool:
+    """Whether a turn's face embeddings go into the fusion (EngineOptions.use_faces)."""
+    return use_faces == "always" or (use_faces == "auto" and manifest.graphs[ROLE_FACE].trained)
 
 
 class Engine:
@@ -247,20 +274,28 @@ class Engine:
         self._text = TextEncoder(bundle.sessions[ROLE_TEXT], m.graphs[ROLE_TEXT])
         self._fusion = Fusion(bundle.sessions[ROLE_FUSION], m.graphs[ROLE_FUSION], m.fusion)
         self._pre = FacePreprocessor(m.face)
-        encoder = FaceEncoder(bundle.sessions[ROLE_FACE], m.graphs[ROLE_FACE], max_batch=options.encode_batch)
+        encoder = (FaceEncoder(bundle.sessions[ROLE_FACE], m.graphs[ROLE_FACE], max_batch=options.encode_batch)
+                   if ROLE_FACE in bundle.sessions else None)
         detector = FaceDetector.from_bundle(bundle, DetectorOptions(detect_max_side=options.detect_max_side))
         self._track_options = TrackOptions.from_config(m.face, iou_threshold=options.track_iou,
                                                        max_lost_frames=options.track_max_lost)
         self._ring = FrameRing(options.ring_capacity, options.max_frame_bytes)
-        self._vision = VisionCache(self._ring, detector, self._pre, encoder, self._track_options,
-                                   NeutralNormaliser(m.face))
-        self._detector = detector
-        self._max_frames = min(options.max_frames or m.face.max_frames, m.fusion.max_frames)
-        self._faces_into_fusion = (options.use_faces == "always" or
-                                   (options.use_faces == "auto" and m.graphs[ROLE_FACE].trained))
+        self._faces_into_fusion = faces_fused(options.use_faces, m)
+        if self._faces_into_fusion and encoder is None:
+            raise UGotMeError(f"use_faces={options.use_faces!r} needs the face encoder, but the bundle "
+                              "was opened without it")
         if options.use_faces == "auto" and not self._faces_into_fusion:
             log.warning("face encoder untrained: faces are detected but turns are answered from text "
-                        "alone (use_faces='always' overrides)")
+                        "alone; the face encoder is not %s (use_faces='always' overrides)",
+                        "loaded" if encoder is None else "run")
+        # Faces that the fusion will not see are detected and counted but never encoded.
+        self._max_frames = min(options.max_frames or m.face.max_frames, m.fusion.max_frames)
+        self._vision = VisionCache(self._ring, detector, self._pre, encoder, self._track_options,
+                                   NeutralNormaliser(m.face), focus_every=options.focus_every,
+                                   encode=self._faces_into_fusion,
+                                   speculate_limit=self._max_frames if options.frame_selection == "first" else None,
+                                   face_dim=int(m.graphs[ROLE_FACE].outputs[0].shape[-1]))
+        self._detector = detector
         context_turns = options.context_turns if options.context_turns is not None else m.text.context_turns
         self._text_cfg = dataclasses.replace(m.text, context_turns=context_turns)
         self._context = DialogueContext(context_turns)
@@ -276,24 +311,48 @@ class Engine:
         self._no_turn.set()
         self._stream_reset = threading.Event()  # a turn ended: restart the worker's speculation
         self._hint_lock = threading.Lock()  # guards _hint only (never held during inference)
-        self._hint: Optional[tuple[float, Optional[str]]] = None  # latest utterance start, person
+        # latest utterance start, its person, and whether begin_utterance gave it (False: the
+        # previous turn's end, the implicit start of a follow-on utterance)
+        self._hint: Optional[tuple[float, Optional[str], bool]] = None
         self._hint_dirty = threading.Event()  # the worker has to (re)apply _hint
         self._stop = threading.Event()
         self._next = 0  # next ring index for the worker
         self._turn_id = 0
         self._closed = False
         self._worker: Optional[threading.Thread] = None
+        if options.warm_up:
+            self._warm_up(encoder)
         if options.worker:
             self._worker = threading.Thread(target=self._worker_loop, name="ugotme-vision", daemon=True)
             self._worker.start()
         log.info("engine ready: %s, max_frames=%d, text_tokens=%d (%s), worker=%s", self.bundle_version,
                  self._max_frames, self._text_tokens, m.fusion.padding, options.worker)
 
+    def _warm_up(self, encoder: Optional[FaceEncoder]) -> None:
+        """(Start-up.) One run of each session the turns use, at its largest shapes."""
+        t0 = time.perf_counter()
+        m = self.manifest
+        ids = np.full((1, self._text_tokens), m.text.pad_id, np.int64)
+        ids[0, 0], ids[0, -1] = m.text.bos_id, m.text.eos_id
+        mask = np.ones_like(ids)
+        states = self._text.encode(ids, mask)
+        emb = np.zeros((self._max_frames, self._vision.dim), np.float32)
+        if self._faces_into_fusion and encoder is not None:
+            emb = encoder.encode(np.zeros((min(self.options.encode_batch, self._max_frames), *self._pre.shape),
+                                          np.float32))[:1].repeat(self._max_frames, axis=0)
+        face_emb, face_mask = pad_faces(emb, m.fusion)
+        self._fusion.logits(states, mask, face_emb, face_mask)
+        log.info("warm-up at %d tokens and %d face slots: %.0f ms", self._text_tokens, face_emb.shape[1],
+                 (time.perf_counter() - t0) * 1e3)
+
     @classmethod
     def from_bundle(cls, path: Union[str, Path], options: Optional[EngineOptions] = None) -> "Engine":
-        """Open the bundle folder (hashes and graphs checked against its manifest) and start."""
+        """Open the bundle folder (hashes and graphs checked against its manifest) and start.
+        The face encoder is not loaded when its faces would not reach the fusion (use_faces)."""
         options = options or EngineOptions()
-        return cls(open_bundle(Path(path), options.bundle_options()), options)
+        manifest = Manifest.load(Path(path))
+        skip = () if faces_fused(options.use_faces, manifest) else (ROLE_FACE,)
+        return cls(open_bundle(Path(path), options.bundle_options(), skip_roles=skip), options)
 
     # --- properties ---------------------------------------------------------------------
     @property
@@ -303,6 +362,11 @@ class Engine:
     @property
     def manifest(self) -> Manifest:
         return self._bundle.manifest
+
+    @property
+    def loaded_graphs(self) -> list[str]:
+        """The graph roles with a session (the face encoder is left out when it is not used)."""
+        return list(self._bundle.sessions)
 
     @property
     def untrained_components(self) -> list[str]:
@@ -378,7 +442,7 @@ class Engine:
             hint = self._hint
         if hint is None:
             return
-        start, person_id = hint
+        start, person_id, _ = hint
         neutral = self._neutral.get(person_id) if person_id is not None else None
         self._safe(self._vision.begin_segment, start, neutral, person_id)
 
@@ -419,26 +483,31 @@ class Engine:
         if person_id is not None and (not isinstance(person_id, str) or not person_id):
             raise TurnError(f"person_id {person_id!r} must be a non-empty string")
         with self._hint_lock:
-            self._hint = (float(start), person_id)
+            self._hint = (float(start), person_id, True)
         self._hint_dirty.set()
         with self._stats_lock:
             self._stats.utterance_hints += 1
 
-    def _take_hint(self, start: float, person_id: Optional[str]) -> tuple[float, Optional[str], bool]:
+    def _take_hint(self, start: float, person_id: Optional[str]
+                   ) -> tuple[float, Optional[str], Optional[tuple[float, Optional[str], bool]]]:
         """The turn's start snapped to a matching hint (and the hint's person when the turn names
-        none); True when the hint matched."""
+        none), and the hint that matched (None: none did)."""
         with self._hint_lock:
             hint = self._hint
         if hint is None or abs(start - hint[0]) > self.options.hint_tolerance:
-            return start, person_id, False
-        return hint[0], person_id if person_id is not None else hint[1], True
+            return start, person_id, None
+        return hint[0], person_id if person_id is not None else hint[1], hint
 
     def _consume_hint(self, end: float) -> None:
-        """After a human turn: a hint at/before its end belonged to it (or is stale); a later one
-        is for the next utterance and is applied again after the stream reset."""
+        """After any turn: a hint at/before its end belonged to it (or is stale) and the turn's
+        end becomes the implicit hint, the start of a follow-on utterance (in a conversation the
+        next person usually speaks right after): the worker anchors its speculation on the first
+        speaker face stamped at/after ``end``, and a turn starting within ``hint_tolerance`` of
+        it reuses those encodings. A later hint is for the next utterance and is kept; either is
+        applied again after the stream reset."""
         with self._hint_lock:
-            if self._hint is not None and self._hint[0] <= end:
-                self._hint = None
+            if self._hint is None or self._hint[0] <= end:
+                self._hint = (end, None, False)
         self._hint_dirty.set()
 
     def _check_open(self) -> None:
@@ -463,10 +532,11 @@ class Engine:
             self._turn_id += 1
             turn_id = self._turn_id
             if turn.from_robot:
-                return self._robot_turn(turn, turn_id, t0)
-            start, person_id, hinted = self._take_hint(start, person_id)
+                return self._robot_turn(turn, turn_id, end, t0)
+            turn_start = start
+            start, person_id, hint = self._take_hint(start, person_id)
             try:
-                return self._human_turn(turn, turn_id, start, end, person_id, t0, hinted)
+                return self._human_turn(turn, turn_id, start, end, person_id, t0, hint, turn_start)
             except TurnError:  # e.g. the training prompt needs a speaker name the turn lacks
                 with self._stats_lock:
                     self._stats.turn_errors += 1
@@ -497,8 +567,9 @@ class Engine:
                           from_robot=from_robot, bundle_version=self.bundle_version,
                           untrained_components=self.untrained_components)
 
-    def _robot_turn(self, turn: Turn, turn_id: int, t0: float) -> TurnResult:
+    def _robot_turn(self, turn: Turn, turn_id: int, end: float, t0: float) -> TurnResult:
         self._context.add(turn)
+        self._consume_hint(end)  # the person's reply starts after the robot's turn
         self._stream_reset.set()  # applied by the worker before its next frame: no waiting here
         with self._stats_lock:
             self._stats.turns += 1
@@ -509,9 +580,16 @@ class Engine:
         return result
 
     def _human_turn(self, turn: Turn, turn_id: int, start: float, end: float,
-                    person_id: Optional[str], t0: float, hinted: bool = False) -> TurnResult:
+                    person_id: Optional[str], t0: float,
+                    hint: Optional[tuple[float, Optional[str], bool]] = None,
+                    turn_start: Optional[float] = None) -> TurnResult:
         timings = StageTimings()
         notes: list[str] = []
+        hinted = hint is not None and hint[2]
+        follow_on = hint is not None and not hint[2]
+        if hint is not None and turn_start is not None and turn_start != start:
+            notes.append(f"turn start moved {(turn_start - start) * 1e3:+.0f} ms to "
+                         f"{'the utterance hint' if hinted else 'the previous turn end'} (hint_tolerance)")
         neutral = self._neutral.get(person_id) if person_id is not None else None
         if person_id is not None and neutral is None:
             notes.append(f"person {person_id!r} has no registered neutral face: first face used")
@@ -545,10 +623,10 @@ class Engine:
         notes.extend(faces.notes)
         if not refs:
             notes.append("no frames in the turn's time window: answered from text alone")
-        elif len(faces.embeddings) == 0:
+        elif faces.faces == 0:
             notes.append("no speaker face in the turn's frames: answered from text alone")
         elif not self._faces_into_fusion:
-            notes.append(f"{len(faces.embeddings)} speaker faces found but not used "
+            notes.append(f"{faces.faces} speaker faces found but not used "
                          f"(use_faces={self.options.use_faces!r}, face encoder "
                          f"{'trained' if self.manifest.graphs[ROLE_FACE].trained else 'untrained'}): "
                          "answered from text alone")
@@ -566,6 +644,7 @@ class Engine:
             s.faces_encoded_tail += faces.tail_encoded
             s.faces_reused += faces.reused
             s.hints_used += int(hinted)
+            s.follow_on_turns += int(follow_on)
         result = self._result(turn_id, False)
         result.emotion = emotion
         result.probabilities = {lab: float(p) for lab, p in zip(LABELS, probs)}
@@ -648,10 +727,12 @@ class Engine:
                 frames_received=s.frames_received, frames_refused=self._ring.refused,
                 frames_decoded=c.frames_decoded, decode_errors=c.decode_errors,
                 frames_dropped=c.frames_dropped, frames_strided=c.frames_strided,
+                frames_focused=c.frames_focused, faces_encoded_stream=c.faces_encoded_stream,
                 out_of_order_frames=self._ring.out_of_order, faces_found=c.faces_found, turns=s.turns,
                 robot_turns=s.robot_turns, turn_errors=s.turn_errors, frames_tail=s.frames_tail,
                 faces_encoded_tail=s.faces_encoded_tail, faces_reused=s.faces_reused,
                 utterance_hints=s.utterance_hints, hints_used=s.hints_used,
+                follow_on_turns=s.follow_on_turns,
                 worker_running=bool(self._worker and self._worker.is_alive()),
                 untrained_components=list(s.untrained_components))
 

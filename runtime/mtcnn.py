@@ -37,6 +37,7 @@ two thirds of it; pooling, crops and NMS the rest.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -54,6 +55,7 @@ from .results import FaceBox
 log = logging.getLogger(__name__)
 
 PYRAMID_RESIZES: tuple[str, ...] = ("cv2_area", "exact_area")
+REGION_MAX_SIDE = 320  # detect_region works on the region shrunk to at most this side
 
 
 @dataclass(frozen=True)
@@ -78,10 +80,12 @@ class DetectorOptions:
             raise ValueError(f"pyramid_resize {self.pyramid_resize!r} not in {PYRAMID_RESIZES}")
 
 
-def pyramid_scales(height: int, width: int, config: DetectorConfig) -> list[float]:
-    """The pyramid scales for an image of this size (facenet's loop, in float64)."""
+def pyramid_scales(height: int, width: int, config: DetectorConfig,
+                   min_face_size: Optional[float] = None) -> list[float]:
+    """The pyramid scales for an image of this size (facenet's loop, in float64); min_face_size
+    overrides the config's (smallest face in ``image`` pixels)."""
     cell = float(config.pnet_cell_size)
-    m = cell / config.min_face_size
+    m = cell / (min_face_size if min_face_size is not None else config.min_face_size)
     minl = min(height, width) * m
     scales = []
     scale = m
@@ -164,12 +168,46 @@ class FaceDetector:
             boxes[:, [1, 3]] *= sy
             points[:, :, 0] *= sx
             points[:, :, 1] *= sy
-        area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-        order = np.argsort(-area, kind="stable")
-        log.debug("%dx%d: %d faces", full_w, full_h, len(order))
-        return [FaceBox(box=tuple(float(v) for v in boxes[i, :4]), score=float(boxes[i, 4]),
-                        landmarks=tuple((float(x), float(y)) for x, y in points[i]))
-                for i in order]
+        log.debug("%dx%d: %d faces", full_w, full_h, len(boxes))
+        return _face_boxes(boxes, points)
+
+    def detect_region(self, image: np.ndarray, region: tuple[float, float, float, float],
+                      min_face_size: float, channel_order: str = BGR) -> list[FaceBox]:
+        """Detect faces of at least ``min_face_size`` px inside ``region`` (x1, y1, x2, y2 in
+        ``image`` pixels, clipped to the image), in full-image coordinates, largest first.
+
+        The focus mode of the streaming worker (``vision.py``): around a tracked speaker's box
+        with a minimum near half its size, the pyramid starts small (a region three faces wide
+        gives a first level of about 72 px), so P-Net costs a fraction of a full frame's and
+        R-Net sees a handful of candidates. The region is shrunk with INTER_AREA to at most
+        ``REGION_MAX_SIDE`` first (a near face need not be searched at full resolution).
+        """
+        if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"image must be (H, W, 3) uint8, got {getattr(image, 'shape', None)}")
+        if not (math.isfinite(min_face_size) and min_face_size > 0):
+            raise ValueError(f"min_face_size must be a positive number, got {min_face_size!r}")
+        h, w = image.shape[:2]
+        x1, y1 = max(0, int(math.floor(region[0]))), max(0, int(math.floor(region[1])))
+        x2, y2 = min(w, int(math.ceil(region[2]))), min(h, int(math.ceil(region[3])))
+        if x2 - x1 < self.config.pnet_cell_size or y2 - y1 < self.config.pnet_cell_size:
+            return []
+        sub = image[y1:y2, x1:x2]
+        s = min(1.0, REGION_MAX_SIDE / max(x2 - x1, y2 - y1))
+        if s < 1.0:
+            sw, sh = max(1, round((x2 - x1) * s)), max(1, round((y2 - y1) * s))
+            sub = cv2.resize(np.ascontiguousarray(sub), (sw, sh), interpolation=cv2.INTER_AREA)
+            sx, sy = (x2 - x1) / sw, (y2 - y1) / sh
+        else:
+            sx = sy = 1.0
+        min_work = max(float(self.config.pnet_cell_size), min_face_size / sx)
+        boxes, points = self._cascade(sub, channel_order, min_face_size=min_work)
+        if len(boxes) == 0:
+            return []
+        boxes[:, [0, 2]] = boxes[:, [0, 2]] * sx + x1
+        boxes[:, [1, 3]] = boxes[:, [1, 3]] * sy + y1
+        points[:, :, 0] = points[:, :, 0] * sx + x1
+        points[:, :, 1] = points[:, :, 1] * sy + y1
+        return _face_boxes(boxes, points)
 
     # --- stages -------------------------------------------------------------------------------
 
@@ -183,12 +221,15 @@ class FaceDetector:
         small = cv2.resize(np.ascontiguousarray(image), (sw, sh), interpolation=cv2.INTER_AREA)
         return small, w / sw, h / sh
 
-    def _plan(self, h: int, w: int) -> list[tuple[float, int, int]]:
-        """(scale, level height, level width) per pyramid level, cached per frame size."""
-        plan = self._plans.get((h, w))
+    def _plan(self, h: int, w: int, min_face_size: Optional[float] = None) -> list[tuple[float, int, int]]:
+        """(scale, level height, level width) per pyramid level, cached per frame size (region
+        plans, whose sizes vary frame to frame, are not cached)."""
+        plan = self._plans.get((h, w)) if min_face_size is None else None
         if plan is None:
-            plan = [(s, int(h * s + 1), int(w * s + 1)) for s in pyramid_scales(h, w, self.config)]
-            self._plans[(h, w)] = plan
+            plan = [(s, int(h * s + 1), int(w * s + 1))
+                    for s in pyramid_scales(h, w, self.config, min_face_size)]
+            if min_face_size is None:
+                self._plans[(h, w)] = plan
             need = max((3 * lh * lw for _, lh, lw in plan), default=0)
             if need > self._level_buffer.size:
                 self._level_buffer = np.empty(need, np.float32)
@@ -204,13 +245,14 @@ class FaceDetector:
         np.multiply(out, np.float32(self.config.pixel_scale), out=out)
         return out
 
-    def _cascade(self, image: np.ndarray, channel_order: str) -> tuple[np.ndarray, np.ndarray]:
+    def _cascade(self, image: np.ndarray, channel_order: str,
+                 min_face_size: Optional[float] = None) -> tuple[np.ndarray, np.ndarray]:
         """Boxes (N, 5) float32 (x1, y1, x2, y2, score) and landmarks (N, 5, 2) in ``image`` pixels."""
         cfg = self.config
         h, w = image.shape[:2]
         ch = self._channels(channel_order)
         empty = (np.empty((0, 5), np.float32), np.empty((0, 5, 2), np.float32))
-        plan = self._plan(h, w)
+        plan = self._plan(h, w, min_face_size)
         if not plan:
             return empty
         integral: Optional[np.ndarray] = None
@@ -271,8 +313,13 @@ class FaceDetector:
 
     def _integral_of(self, image: np.ndarray) -> np.ndarray:
         h, w = image.shape[:2]
+        n = (h + 1) * (w + 1) * 3
         if self._integral.shape != (h + 1, w + 1, 3):
-            self._integral = np.empty((h + 1, w + 1, 3), np.int32)
+            if n > self._integral.size:
+                self._integral = np.empty((h + 1, w + 1, 3), np.int32)
+            else:  # a smaller region: a view of the frame-sized buffer (no allocation per frame)
+                view = self._integral.reshape(-1)[:n].reshape(h + 1, w + 1, 3)
+                return bx.integral_image(np.ascontiguousarray(image), out=view)
         return bx.integral_image(np.ascontiguousarray(image), out=self._integral)
 
     def _crops(self, integral: np.ndarray, boxes: np.ndarray, w: int, h: int, size: int,
@@ -287,6 +334,15 @@ class FaceDetector:
         crops = bx.area_resize_windows(integral, windows, size, size)  # (N, size, size, 3)
         out = np.empty((len(boxes), 3, size, size), np.float32)
         return boxes, self._normalise(crops[:, :, :, ch].transpose(0, 3, 1, 2), out)
+
+
+def _face_boxes(boxes: np.ndarray, points: np.ndarray) -> list[FaceBox]:
+    """FaceBoxes, largest box first (facenet's select_largest order)."""
+    area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    order = np.argsort(-area, kind="stable")
+    return [FaceBox(box=tuple(float(v) for v in boxes[i, :4]), score=float(boxes[i, 4]),
+                    landmarks=tuple((float(x), float(y)) for x, y in points[i]))
+            for i in order]
 
 
 __all__ = ["FaceDetector", "DetectorOptions", "pyramid_scales", "PYRAMID_RESIZES", "RGB", "BGR"]

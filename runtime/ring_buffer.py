@@ -8,7 +8,9 @@ frames by acquisition timestamp and read them as zero-copy ``memoryview`` slices
   640 720p JPEGs). A plain ``np.zeros`` of this size is backed by transparent huge pages here, so
   each 2 MiB page a 70 KB frame touches became resident (the whole 671 MB ring). A push copies the
   frame once into its slot and writes the metadata into preallocated arrays: no per-frame
-  allocation in steady state.
+  allocation in steady state. When a frame is smaller than the one its slot held, the whole pages
+  past its end are given back (``MADV_DONTNEED``), so the resident size follows the frames now
+  buffered rather than creeping up to the largest frame each slot ever held.
 * The oldest slot is overwritten when the ring is full. Every push gets an increasing ``index``;
   the slot remembers the index that wrote it (its generation). A reader holding a :class:`FrameRef`
   checks :meth:`FrameRing.is_current` after it has finished with the bytes (or with any view
@@ -71,6 +73,7 @@ class FrameRing:
         self._mmap = mmap.mmap(-1, self.capacity * self.max_bytes_per_slot)
         if hasattr(mmap, "MADV_NOHUGEPAGE"):  # keep residency to the pages frames really touch
             self._mmap.madvise(mmap.MADV_NOHUGEPAGE)
+        self._can_release = hasattr(mmap, "MADV_DONTNEED")
         self._store = np.frombuffer(self._mmap, dtype=np.uint8).reshape(
             self.capacity, self.max_bytes_per_slot)
         self._flat = memoryview(self._store.reshape(-1))
@@ -135,6 +138,7 @@ class FrameRing:
             self._gen[slot] = -1  # readers of the old frame now see it as overwritten
             off = slot * self.max_bytes_per_slot
             self._flat[off:off + n] = mv
+            self._release(off, n, int(self._nbytes[slot]))
             self._ts[slot] = timestamp
             self._seq[slot] = seq
             self._nbytes[slot] = n
@@ -150,6 +154,19 @@ class FrameRing:
                 self._last_ts = timestamp
             self._cond.notify_all()
         return index
+
+    def _release(self, off: int, n: int, previous: int) -> None:
+        """Give back the pages lying wholly between the new frame's end and the old one's (a
+        page shared with the next slot, when slots are not page multiples, is kept)."""
+        if not self._can_release or previous <= n:
+            return
+        page = mmap.PAGESIZE
+        lo = -(-(off + n) // page) * page
+        hi = -(-(off + previous) // page) * page
+        if hi > off + self.max_bytes_per_slot:  # that last page is shared with the next slot
+            hi = (off + self.max_bytes_per_slot) // page * page
+        if hi > lo:
+            self._mmap.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
 
     # --- readers -------------------------------------------------------------------------
     @property

@@ -28,6 +28,21 @@ Who computes what (see ``engine.py`` for the threads):
   speculative embedding is reused (results equal the no-worker path's).
 * ``face_limit`` bounds the faces encoded at a turn's end: beyond it a uniform subset of the
   faces to encode is used (first face kept as neutral) and the rest count as skipped.
+* focus detection (``focus_every`` >= 2, the worker only): while the running track holds the
+  speaker (matched in the last processed frame), the worker runs MTCNN only in a region three
+  face widths wide around the speaker's box, for faces of at least half its size
+  (``FaceDetector.detect_region``), and the whole frame again every ``focus_every``-th
+  processed frame and whenever the track is empty or lost, so another face entering the scene
+  is seen within ``focus_every`` frames. A focused frame's detections hold only faces inside
+  the region; the window track replays them like any other. Frames processed at a turn's end
+  and the no-worker path always use the whole frame, so with focus on their boxes may differ
+  from the worker's by the detection scale (the region is searched at up to 320 px, the frame
+  at ``detect_max_side``).
+* ``encode=False`` (the Engine does not feed faces to the fusion, e.g. an untrained face
+  encoder): faces are detected, tracked and counted, but no crop is encoded (no speculative
+  work, no tail encoding): ``TurnFaces.embeddings`` is empty and ``faces`` counts them.
+* ``speculate_limit`` (the Engine sets max_frames with "first" frame selection): the worker
+  encodes at most that many faces per utterance; the later ones are never selected.
 """
 
 from __future__ import annotations
@@ -61,11 +76,14 @@ class VisionCounters:
     frames_dropped: int = 0  # overwritten in the ring before or while being processed
     frames_strided: int = 0
     faces_found: int = 0  # processed frames with at least one speaker candidate
+    frames_focused: int = 0  # frames the worker detected in the speaker's region only
+    faces_encoded_stream: int = 0  # faces the worker encoded speculatively while streaming
 
 
 @dataclass
 class TurnFaces:
-    """The face side of one turn: embeddings (N, D) float32 of the sequence's selected frames."""
+    """The face side of one turn: embeddings (N, D) float32 of the sequence's selected frames
+    (N = ``faces``; N = 0 when the cache does not encode)."""
 
     embeddings: np.ndarray
     frames_in_window: int
@@ -76,6 +94,27 @@ class TurnFaces:
     reused: int  # embeddings taken from the worker's speculation
     notes: list[str] = field(default_factory=list)
     frames_failed: int = 0  # undecodable, overwritten before processing, or uncroppable
+    faces: int = -1  # usable speaker faces selected (= len(embeddings) when encoding); set in __post_init__
+
+    def __post_init__(self) -> None:
+        if self.faces < 0:
+            self.faces = len(self.embeddings)
+
+
+FOCUS_WIDTHS = 3.0  # the focus region is this many face widths wide (and high), centred on the box
+FOCUS_MIN_FACE = 0.5  # ... and searched for faces of at least this fraction of the box's side
+
+
+def focus_region(box: tuple[float, float, float, float], min_size: float
+                 ) -> tuple[tuple[float, float, float, float], float]:
+    """The region around a tracked speaker box and the smallest face to search in it (never
+    below the track's own ``min_size``: smaller faces could not be the speaker anyway)."""
+    x1, y1, x2, y2 = box
+    side = max(x2 - x1, y2 - y1)
+    cx, cy = (x1 + x2) / 2.0, (y1 + y2) / 2.0
+    half = FOCUS_WIDTHS * side / 2.0
+    min_face = max(float(min_size), FOCUS_MIN_FACE * min(x2 - x1, y2 - y1), 1.0)
+    return (cx - half, cy - half, cx + half, cy + half), min_face
 
 
 def select_frames(n: int, max_frames: int, mode: str) -> list[int]:
@@ -94,7 +133,14 @@ class VisionCache:
     """Per-slot vision facts for one ring (not thread-safe: the Engine serialises access)."""
 
     def __init__(self, ring: FrameRing, detector: FaceDetector, preprocessor: FacePreprocessor,
-                 encoder: FaceEncoder, track_options: TrackOptions, normaliser: NeutralNormaliser) -> None:
+                 encoder: Optional[FaceEncoder], track_options: TrackOptions, normaliser: NeutralNormaliser,
+                 focus_every: int = 0, encode: bool = True,
+                 speculate_limit: Optional[int] = None, face_dim: Optional[int] = None) -> None:
+        """encoder: None only with ``encode=False`` (then ``face_dim`` gives the embedding size)."""
+        if focus_every < 0:
+            raise ValueError(f"focus_every must be >= 0, got {focus_every}")
+        if encoder is None and (encode or face_dim is None):
+            raise ValueError("a VisionCache without a face encoder needs encode=False and face_dim")
         cap = ring.capacity
         size = preprocessor.size
         self.ring = ring
@@ -103,16 +149,25 @@ class VisionCache:
         self.encoder = encoder
         self.track_options = track_options
         self.normaliser = normaliser
+        self.focus_every = focus_every  # 0 / 1: every frame is detected whole
+        self.encode = encode
+        # "first" frame selection uses a sequence's first max_frames faces only: the worker
+        # encodes no more than that many per utterance (later ones could never be selected)
+        self.speculate_limit = speculate_limit
+        self._speculated = 0
+        self._since_full = 0  # focused frames since the last whole-frame detection
         self.counters = VisionCounters()
         self._index = np.full(cap, -1, np.int64)
         self._status = np.zeros(cap, np.int8)
         self._width = np.zeros(cap, np.int64)
+        self._height = np.zeros(cap, np.int64)
         self._faces: list[Optional[list[FaceBox]]] = [None] * cap
         self._crop_face = np.full(cap, -1, np.int64)  # face index whose crop is stored
         self._crops = np.zeros((cap, size, size, 3), np.uint8)  # in the config's channel order
-        self._emb = np.zeros((cap, encoder.dim), np.float32)
+        self.dim = encoder.dim if encoder is not None else int(face_dim)
+        self._emb = np.zeros((cap, self.dim if encode else 0), np.float32)
         self._emb_key: list[Optional[Hashable]] = [None] * cap
-        self._batch = np.zeros((encoder.max_batch, 3, size, size), np.float32)
+        self._batch = np.zeros((encoder.max_batch if encode else 0, 3, size, size), np.float32)
         self._one = np.zeros((1, 3, size, size), np.float32)
         # the worker's speculation
         self.stream_track = SpeakerTrack(track_options)
@@ -174,17 +229,18 @@ class VisionCache:
         frame = self._decode(ref)
         if frame is None:
             return DECODE_ERROR, None
-        faces = self.detector.detect(frame.image, frame.channel_order)
         s = ref.slot
         tracker = self.stream_track if speculative else track
         if speculative and self._segment_start is not None and ref.timestamp < self._segment_start:
             tracker = None  # a late frame from before the utterance began: not speculated on
+        faces = self._detect(frame, tracker if speculative else None)
         pick = tracker.update(faces, frame.width) if tracker is not None else None
         cropped = pick is not None and self._crop_into(s, frame.image, frame.channel_order, faces[pick])
         if not self.ring.is_current(ref):  # overwritten while we read it: discard everything
             self.counters.frames_dropped += 1
             return DROPPED, None
         self._index[s], self._status[s], self._width[s] = ref.index, OK, frame.width
+        self._height[s] = frame.image.shape[0]
         self._faces[s] = faces
         self._crop_face[s] = pick if cropped else -1
         self._emb_key[s] = None
@@ -195,14 +251,31 @@ class VisionCache:
             self._speculate(ref, int(pick))
         return OK, pick
 
+    def _detect(self, frame, tracker: Optional[SpeakerTrack]) -> list[FaceBox]:
+        """Whole-frame detection, or (the worker, focus on, the speaker tracked in the previous
+        processed frame, not yet due for a whole frame) detection in the speaker's region."""
+        if (tracker is not None and self.focus_every >= 2 and tracker.box is not None
+                and tracker.lost_frames == 0 and self._since_full < self.focus_every - 1):
+            region, min_face = focus_region(tracker.box, self.track_options.min_size)
+            self._since_full += 1
+            self.counters.frames_focused += 1
+            return self.detector.detect_region(frame.image, region, min_face, frame.channel_order)
+        self._since_full = 0
+        return self.detector.detect(frame.image, frame.channel_order)
+
     def _speculate(self, ref: FrameRef, k: int) -> None:
         """Queue the stored crop of ``ref`` (face k) for speculative encoding; the first one
         since the stream was reset becomes the anchor."""
         s = ref.slot
+        if not self.encode:
+            return
         if self._anchor is None:
             self._anchor = (ref.index, k)
             self._anchor_ts, self._anchor_box = ref.timestamp, tuple(self._faces[s][k].box)
             self._preprocess_slot(s, self._anchor_face)
+        if self.speculate_limit is not None and self._speculated >= self.speculate_limit:
+            return
+        self._speculated += 1
         self._pending.append(s)
 
     def _recrop(self, ref: FrameRef, k: int) -> bool:
@@ -249,6 +322,7 @@ class VisionCache:
             neutral_key, neutral_face = self._anchor, self._anchor_face
         keys = [self._key(neutral_key, int(self._crop_face[s])) for s in slots]
         self._encode_slots(slots, keys, neutral_face)
+        self.counters.faces_encoded_stream += len(slots)
         del self._pending[:len(take)]  # only now: wait_idle() watches pending
         return len(slots)
 
@@ -259,6 +333,8 @@ class VisionCache:
     def reset_stream(self) -> None:
         """A turn ended: the next utterance starts a new running track and anchor."""
         self.stream_track.reset()
+        self._since_full = 0
+        self._speculated = 0
         self._anchor = None
         self._pending.clear()
         self._segment_start = None
@@ -374,6 +450,11 @@ class VisionCache:
         if track.switches:
             notes.append(f"speaker track re-acquired {track.switches} time(s) in the window")
         keep = [seq[i] for i in select_frames(len(seq), max_frames, selection)]
+        if not self.encode:  # detected and counted only: no crops re-taken, nothing encoded
+            usable_n = sum(1 for ref, k in keep if self._crop_face[ref.slot] == k or self._croppable(ref, k))
+            return TurnFaces(np.zeros((0, self.dim), np.float32), len(refs), len(seq),
+                             strided + len(seq) - len(keep), tail, 0, 0, notes,
+                             failed + len(keep) - usable_n, faces=usable_n)
         if keep and face_limit is not None:
             neutral_key, _ = self._neutral_for(keep[0], neutral, neutral_id, neutral_anchor)
             need = [i for i, (ref, k) in enumerate(keep)
@@ -394,7 +475,7 @@ class VisionCache:
         failed += len(keep) - len(usable)
         skipped = strided + len(seq) - len(keep)
         if not usable:
-            d = self.encoder.dim
+            d = self.dim
             return TurnFaces(np.zeros((0, d), np.float32), len(refs), len(seq), skipped, tail, 0, 0,
                              notes, failed)
         neutral_key, note = self._neutral_for(usable[0], neutral, neutral_id, neutral_anchor)
@@ -414,6 +495,15 @@ class VisionCache:
         emb = np.stack([self._emb[ref.slot] for ref, _ in usable]).astype(np.float32, copy=False)
         return TurnFaces(emb, len(refs), len(seq), skipped, tail, len(missing),
                          len(usable) - len(missing), notes, failed)
+
+    def _croppable(self, ref: FrameRef, k: int) -> bool:
+        """Whether face k of a processed frame lies (partly) inside the frame: what a crop
+        needs, told from the box alone (no decode)."""
+        try:
+            self.pre.window(self._faces[ref.slot][k].box, int(self._width[ref.slot]), int(self._height[ref.slot]))
+        except (UGotMeError, ValueError):
+            return False
+        return True
 
     def _neutral_for(self, first: tuple[FrameRef, int], neutral: Optional[np.ndarray],
                      neutral_id: Optional[str], neutral_anchor: str) -> tuple[Hashable, str]:

@@ -22,7 +22,8 @@ from vision_scenes import MTCNN_ROLES, mtcnn_dir  # noqa: E402,F401 (fixture)
 STAGE_ROWS = ("jpeg_decode 640x480", "jpeg_decode 1280x720", "mtcnn 640x480 ours fp32",
               "mtcnn 1280x720 ours fp32", "mtcnn 1280x720 ours engine setting",
               "face_encoder b1 fp32 per face", "face_encoder b8 fp32 per face",
-              "vision worker per frame (engine setting, 1 thread)", "text_encoder 64 tok fp32",
+              "vision worker per frame, whole frames (1 thread)", "vision worker per frame, focus (1 thread)",
+              "text_encoder 64 tok fp32",
               "tokenize prompt", "fusion fp32", "policy")
 STREAM_ROWS = ("streaming only: frames decoded per s", "streaming only: server CPU",
                "streaming + turns: frames decoded per s", "streaming + turns: server CPU", "server peak RSS")

@@ -62,6 +62,9 @@ def blank_jpeg() -> bytes:
 def opts(**kw) -> EngineOptions:
     # The stub bundles' face encoders are untrained: these tests exercise the face path anyway.
     kw.setdefault("use_faces", "always")
+    # Whole-frame detection in the worker too, so its boxes equal the no-worker path's
+    # (focus detection has its own tests in test_focus_detect.py).
+    kw.setdefault("focus_every", 0)
     return EngineOptions(seed=0, **kw)
 
 

@@ -138,3 +138,39 @@ def test_wait_for_push_times_out_and_wakes():
     assert not ring.wait_for_push(0, 0.01)
     threading.Timer(0.05, lambda: ring.push(b"x", 0.0, 0)).start()
     assert ring.wait_for_push(0, 5.0)
+
+
+def _resident_kb(address: int) -> int:
+    """Rss (kB) of the mapping that starts at ``address`` (/proc/self/smaps)."""
+    with open("/proc/self/smaps") as f:
+        inside = False
+        for line in f:
+            head = line.split()[0]
+            if "-" in head and len(line.split()) >= 5 and all(c in "0123456789abcdef-" for c in head):
+                lo = int(head.split("-")[0], 16)
+                inside = lo == address
+            elif inside and line.startswith("Rss:"):
+                return int(line.split()[1])
+    raise AssertionError("ring mapping not found in /proc/self/smaps")
+
+
+@pytest.mark.skipif(not hasattr(__import__("mmap"), "MADV_DONTNEED"), reason="needs madvise")
+def test_resident_size_follows_the_frames_now_buffered():
+    """Large frames then small ones in every slot: the pages past the small frames are given
+    back, so residency does not stay at the largest frame each slot ever held."""
+    slot = 256 * 1024 + 100  # not a page multiple: the page shared by two slots is kept
+    ring = FrameRing(capacity=32, max_bytes_per_slot=slot)
+    address = ring._store.ctypes.data
+    big, small = bytes(range(256)) * 800, b"\x07" * 10_000  # 204,800 and 10,000 bytes
+    for i in range(32):
+        ring.push(big, i * 0.04, seq=i)
+    full = _resident_kb(address)
+    assert full >= 32 * 200  # 32 slots x ~200 kB resident
+    for i in range(32, 64):
+        ring.push(small, i * 0.04, seq=i)
+    after = _resident_kb(address)
+    assert after <= 32 * 16  # 10 kB spans at most 4 pages of a slot (before: 200 kB each)
+    refs, _ = ring.refs_since(32)
+    assert all(bytes(ring.data(r)) == small for r in refs)  # neighbours untouched
+    ring.push(big, 64 * 0.04, seq=64)  # a released page is zero-filled and rewritten
+    assert bytes(ring.data(ring.refs_since(64)[0][0])) == big
