@@ -20,6 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _register_extract(sub)
     _register_eval(sub)
     _register_pack(sub)
+    _register_calibrate(sub)
 
 
 # --- train -------------------------------------------------------------------------------------
@@ -228,4 +229,42 @@ def _run_pack(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         return 2
     log.info("default weights: %s (%.1f MB), record %s", out, summary["bytes"] / 1e6, record)
+    return 0
+
+
+# --- calibrate ---------------------------------------------------------------------------------
+
+def _register_calibrate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate", help="fit per-class logit offsets of a trained checkpoint on MELD dev",
+        description="Run a checkpoint written by `ugotme train` over MELD dev (its training prompt, "
+                    "tokenizer and context), fit one offset per class on the logits for weighted-F1 "
+                    "(coordinate ascent, export/calibrate.py), report a two-fold cross-validation "
+                    "over dev dialogues, add the offsets to the classifier bias and save the result "
+                    "(our checkpoint format, the fit recorded) to --out.")
+    p.add_argument("--checkpoint", required=True, type=Path)
+    p.add_argument("--meld", required=True, type=Path, help="folder with dev_sent_emo.csv")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--threads", type=int, default=2)
+    p.set_defaults(func=_run_calibrate)
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    from ugotme.runtime.errors import UGotMeError
+
+    from .calibrate import calibrate_checkpoint
+
+    if args.out.resolve() == args.checkpoint.resolve():
+        log.error("--out must differ from --checkpoint (the uncalibrated checkpoint is kept)")
+        return 2
+    try:
+        fit = calibrate_checkpoint(args.checkpoint, args.meld, args.out, threads=args.threads)
+    except (UGotMeError, OSError) as exc:
+        log.error("%s", exc)
+        return 2
+    sys.stdout.write(f"dev weighted-F1 {fit.weighted_f1_before:.2f} -> {fit.weighted_f1_after:.2f} with offsets "
+                     f"{[round(b, 2) for b in fit.bias]}\n")
+    for f in fit.folds:
+        sys.stdout.write(f"  fold {f['fold']}: held-out {f['held_out']} utterances, weighted-F1 "
+                         f"{f['held_out_wf1_before']:.2f} -> {f['held_out_wf1_after']:.2f}\n")
     return 0

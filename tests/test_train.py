@@ -190,3 +190,20 @@ def test_cli_train_tiny(tmp_path):
     assert extra["options"]["train_text_layers"] == 0 and extra["options"]["epochs"] == 1
     assert main(["train", "--meld", str(tmp_path), "--text-encoder", str(MINILM), "--out", str(out),
                  "--resume"]) == 2
+
+
+def test_calibrate_adds_dev_fitted_offsets_to_the_classifier(runs, tmp_path):
+    from ugotme.export.calibrate import calibrate_checkpoint
+    from ugotme.export.checkpoint import load_checkpoint
+    from ugotme.export.train import TrainError
+
+    src = Path(runs["full"].checkpoint)
+    fit = calibrate_checkpoint(src, MELD_DIR, tmp_path / "cal.pt", threads=1)
+    assert len(fit.bias) == 7 and abs(sum(fit.bias)) < 1e-9
+    assert fit.weighted_f1_after >= fit.weighted_f1_before and len(fit.folds) == 2
+    before, after = load_checkpoint(src), load_checkpoint(tmp_path / "cal.pt")
+    shift = (after.model.classifier.bias - before.model.classifier.bias).detach().numpy()
+    np.testing.assert_allclose(shift, fit.bias, atol=1e-6)
+    assert after.info["extra"]["calibration"]["bias"] == pytest.approx(fit.bias)
+    with pytest.raises(TrainError, match="calibrated already"):
+        calibrate_checkpoint(tmp_path / "cal.pt", MELD_DIR, tmp_path / "twice.pt")
