@@ -163,7 +163,9 @@ class VisionCache:
         self._height = np.zeros(cap, np.int64)
         self._faces: list[Optional[list[FaceBox]]] = [None] * cap
         self._crop_face = np.full(cap, -1, np.int64)  # face index whose crop is stored
-        self._crops = np.zeros((cap, size, size, 3), np.uint8)  # in the config's channel order
+        # crops in the config's channel order; none are kept when nothing is encoded (that saves
+        # the resident 49 MB a full 640-slot ring of 160x160 crops takes)
+        self._crops = np.zeros((cap if encode else 0, size, size, 3), np.uint8)
         self.dim = encoder.dim if encoder is not None else int(face_dim)
         self._emb = np.zeros((cap, self.dim if encode else 0), np.float32)
         self._emb_key: list[Optional[Hashable]] = [None] * cap
@@ -210,6 +212,8 @@ class VisionCache:
             return None
 
     def _crop_into(self, slot: int, image: np.ndarray, order: str, face: FaceBox) -> bool:
+        if not self.encode:  # only whether it could be cropped (no pixels are kept)
+            return self._box_inside(face.box, image.shape[1], image.shape[0])
         try:
             crop = self.pre.crop(image, face.box)
         except (UGotMeError, ValueError) as exc:  # box outside the frame
@@ -363,6 +367,8 @@ class VisionCache:
             k = self.stream_track.update(self._faces[s], int(self._width[s]))
             if k is None:
                 continue
+            if not self.encode:
+                continue  # the track is replayed; nothing to crop or encode
             if self._crop_face[s] != k and not self._recrop(ref, int(k)):
                 continue
             self._speculate(ref, int(k))
@@ -499,8 +505,12 @@ class VisionCache:
     def _croppable(self, ref: FrameRef, k: int) -> bool:
         """Whether face k of a processed frame lies (partly) inside the frame: what a crop
         needs, told from the box alone (no decode)."""
+        return self._box_inside(self._faces[ref.slot][k].box, int(self._width[ref.slot]),
+                                int(self._height[ref.slot]))
+
+    def _box_inside(self, box: tuple[float, float, float, float], width: int, height: int) -> bool:
         try:
-            self.pre.window(self._faces[ref.slot][k].box, int(self._width[ref.slot]), int(self._height[ref.slot]))
+            self.pre.window(box, width, height)
         except (UGotMeError, ValueError):
             return False
         return True
