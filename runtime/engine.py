@@ -149,11 +149,12 @@ class EngineOptions:
     focus_every: the worker's focus detection (vision.py): while it tracks the speaker, MTCNN
       runs only in a region three face widths wide around the speaker's box, and on the whole
       frame every focus_every-th processed frame (and whenever no speaker is tracked), so a new
-      face is seen within that many frames. Measured on this 2-core host (one thread, 1280x720
-      scene with three faces): the whole-frame cascade at 640 px about 50 ms, the focused one
-      about 5 ms. 0 or 1: every frame is detected whole. Turn-end and no-worker processing always
-      detect whole frames, so with focus on the worker's face boxes can differ from the
-      no-worker path's by the detection scale (tests that compare the two set it to 0).
+      face is seen within that many frames. Measured on this 2-core host (`ugotme bench`, one
+      thread, 1280x720 scene with three faces, fp32 face encoder): the worker's work per frame
+      fell from 116-118 ms (whole frames) to 58-71 ms. 0 or 1: every frame is detected whole.
+      Turn-end and no-worker processing always detect whole frames, so with focus on the
+      worker's face boxes can differ from the no-worker path's by the detection scale (tests
+      that compare the two set it to 0).
     use_faces: "auto" (default) feeds the turn's face embeddings to the fusion only when the
       bundle's face encoder is trained: an untrained (random) encoder carries no information and
       a fusion head trained on transcripts alone never saw faces, so its answers would only get
