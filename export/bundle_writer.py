@@ -35,8 +35,9 @@ import numpy as np
 import torch
 
 from ugotme.runtime.errors import UGotMeError
-from ugotme.runtime.manifest import (LABELS, ROLE_FACE, ROLE_FUSION, ROLE_TEXT, DetectorConfig,
-                                     FacePreprocess, GraphSpec, Manifest, TextConfig)
+from ugotme.runtime.manifest import (DEFAULT_WEIGHTS_KEY, LABELS, ROLE_FACE, ROLE_FUSION, ROLE_TEXT,
+                                     DetectorConfig, FacePreprocess, GraphSpec, Manifest, TextConfig,
+                                     sha256_file)
 
 from .default_weights import minilm_dir
 from .onnx_io import ExportError, require
@@ -188,6 +189,7 @@ class _Source:
     description: str
     notes: dict[str, str] = field(default_factory=dict)
     tokenizer_record: Any = None  # TokenizerRecord written into the bundle folder already
+    versions: dict[str, str] = field(default_factory=dict)  # added to the manifest's exporter_versions
 
 
 def build_bundle(opts: ExportOptions) -> Manifest:
@@ -277,7 +279,7 @@ def _build_into(tmp: Path, opts: ExportOptions, progress: _Progress) -> Manifest
     manifest = Manifest(
         bundle_name=name, bundle_version=opts.version,
         created_utc=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        exporter_versions=exporter_versions(), labels=list(LABELS), graphs=graphs,
+        exporter_versions=exporter_versions() | src.versions, labels=list(LABELS), graphs=graphs,
         detector=DetectorConfig(), face=FacePreprocess(max_frames=cfg.max_frames), text=text_cfg,
         fusion=fusion_cfg, extra_files={record.file: record.sha256},
         description=src.description + (f" UNTRAINED components: {', '.join(untrained)}." if untrained else "")
@@ -368,7 +370,8 @@ def _default_source(opts: ExportOptions) -> _Source:
             trained = {**trained, ROLE_FACE: face_trained}
         return _Source(model, text_dir, trained, {r: source for r in (ROLE_TEXT, ROLE_FACE, ROLE_FUSION)},
                        opts.padding or ("dynamic" if model.config.variant == "masked" else "exact"),
-                       f"Default bundle with the trained default weights {shipped.path.name}.")
+                       f"Default bundle with the trained default weights {shipped.path.name}.",
+                       versions={DEFAULT_WEIGHTS_KEY: sha256_file(shipped.path)})
     text = AutoModel.from_pretrained(str(text_dir), local_files_only=True, attn_implementation="eager").eval()
     text.pooler = None  # VL2E uses all token states
     face, face_trained, face_src = _face_encoder(opts)

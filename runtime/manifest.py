@@ -38,6 +38,9 @@ ROLE_ONET = "mtcnn_onet"
 ROLE_FACE = "face_encoder"
 ROLE_TEXT = "text_encoder"
 ROLE_FUSION = "fusion"
+# exporter_versions key of a default bundle: the sha256 of the shipped default weights it was
+# built from (the demo rebuilds its cached default bundle when the package ships other weights)
+DEFAULT_WEIGHTS_KEY = "default_weights_sha256"
 GRAPH_ROLES: tuple[str, ...] = (ROLE_PNET, ROLE_RNET, ROLE_ONET, ROLE_FACE, ROLE_TEXT, ROLE_FUSION)
 
 PRECISIONS: tuple[str, ...] = ("fp32", "int8")

@@ -4,6 +4,7 @@ at 25 FPS 1280x720 with a short scripted dialogue, and prints each answer and a 
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 import sys
@@ -21,7 +22,8 @@ from ..robot_client.scene import SceneOptions
 from ..robot_client.script import ScriptTurn
 from ..robot_client.sources import SceneSource
 from ..robot_client.streamer import StreamOptions
-from ..runtime.manifest import MANIFEST_NAME
+from ..runtime.errors import UGotMeError
+from ..runtime.manifest import DEFAULT_WEIGHTS_KEY, MANIFEST_NAME, Manifest, sha256_file
 from . import protocol as P
 from .engine_api import EngineLike, load_engine
 from .server import Server, ServerOptions
@@ -58,19 +60,52 @@ class DemoOptions:
     pace: float = 1.0  # scales the dialogue's times (tests run it faster)
 
 
+def shipped_default_weights() -> Optional[Path]:
+    """The default weights file the installed package ships (located, not imported: the
+    exporter needs torch), or None."""
+    spec = importlib.util.find_spec("ugotme.export")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    path = Path(list(spec.submodule_search_locations)[0]) / "default_weights" / "vl2e_default.pt"
+    return path if path.is_file() else None
+
+
+def _stale_reason(path: Path) -> str:
+    """Why the cached default bundle at ``path`` no longer matches the shipped default weights
+    ("" when it does, or when there is nothing to compare with)."""
+    weights = shipped_default_weights()
+    if weights is None:
+        return ""
+    try:
+        built_from = Manifest.load(path).exporter_versions.get(DEFAULT_WEIGHTS_KEY, "")
+    except UGotMeError as exc:
+        return f"its manifest does not load ({exc})"
+    if built_from != sha256_file(weights):
+        return "it was built from other default weights than this package ships"
+    return ""
+
+
 def ensure_bundle(path: Optional[Path], out: TextIO) -> Path:
-    """The bundle folder to serve; builds the default bundle there when it has no manifest."""
-    path = Path(path) if path is not None else default_bundle_dir()
+    """The bundle folder to serve. ``path`` None: the cached default bundle, built when missing
+    and rebuilt when the package's default weights changed since it was built."""
+    given = path is not None
+    path = Path(path) if given else default_bundle_dir()
+    overwrite = False
     if (path / MANIFEST_NAME).is_file():
-        return path
-    out.write(f"Building the default bundle in {path} (once; needs the export extra) ...\n")
+        reason = "" if given else _stale_reason(path)
+        if not reason:
+            return path
+        out.write(f"Rebuilding the cached default bundle in {path}: {reason} ...\n")
+        overwrite = True
+    else:
+        out.write(f"Building the default bundle in {path} (once; needs the export extra) ...\n")
     out.flush()
     try:
         from ..export.bundle_writer import ExportOptions, build_bundle  # noqa: PLC0415 (torch)
     except ImportError as exc:
         raise RuntimeError(f"no bundle at {path} and the exporter is not installed ({exc}); "
                            "install the export extra or pass --bundle DIR") from exc
-    build_bundle(ExportOptions(out=path, default=True))
+    build_bundle(ExportOptions(out=path, default=True, overwrite=overwrite))
     return path
 
 

@@ -76,15 +76,26 @@ def test_demo_through_the_real_engine_on_a_stub_bundle(tmp_path: Path) -> None:
 
 def test_missing_bundle_is_built_with_the_default_export(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import dataclasses
+
     import ugotme.export.bundle_writer as bw
-    from ugotme.server.demo import ensure_bundle
+    from stubs.make_stub_bundle import make_stub_bundle
+    from ugotme.runtime.manifest import DEFAULT_WEIGHTS_KEY, Manifest, sha256_file
+    from ugotme.server.demo import ensure_bundle, shipped_default_weights
 
+    weights = shipped_default_weights()
+    assert weights is not None and weights.name == "vl2e_default.pt"  # the committed default
     calls = []
+    built_from = {"sha": sha256_file(weights)}
 
-    def fake_build(opts: bw.ExportOptions) -> None:
+    def fake_build(opts: bw.ExportOptions) -> None:  # a stub bundle stamped like the exporter does
         calls.append(opts)
-        Path(opts.out).mkdir(parents=True)
-        (Path(opts.out) / "manifest.json").write_text("{}")
+        assert opts.overwrite == (len(calls) > 1)
+        make_stub_bundle(Path(opts.out))
+        m = Manifest.load(Path(opts.out))
+        m = dataclasses.replace(m, exporter_versions={**m.exporter_versions, DEFAULT_WEIGHTS_KEY: built_from["sha"]})
+        m.write(Path(opts.out))
 
     monkeypatch.setattr(bw, "build_bundle", fake_build)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
@@ -94,3 +105,11 @@ def test_missing_bundle_is_built_with_the_default_export(monkeypatch: pytest.Mon
     assert len(calls) == 1 and calls[0].default and Path(calls[0].out) == path
     assert "Building the default bundle" in out.getvalue()
     assert ensure_bundle(None, io.StringIO()) == path and len(calls) == 1  # built once, then reused
+    # the package now ships other default weights: the cached bundle is stale and rebuilt
+    m = Manifest.load(path)
+    dataclasses.replace(m, exporter_versions={**m.exporter_versions, DEFAULT_WEIGHTS_KEY: "0" * 64}).write(path)
+    out = io.StringIO()
+    assert ensure_bundle(None, out) == path and len(calls) == 2
+    assert "Rebuilding the cached default bundle" in out.getvalue() and "other default weights" in out.getvalue()
+    # a bundle the user names is served as it is
+    assert ensure_bundle(path, io.StringIO()) == path and len(calls) == 2

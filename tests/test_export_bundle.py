@@ -19,7 +19,8 @@ from ugotme.export import bundle_writer as bw  # noqa: E402
 from ugotme.export.checkpoint import CheckpointError  # noqa: E402
 from ugotme.runtime.bundle import BundleOptions, open_bundle  # noqa: E402
 from ugotme.runtime.errors import ManifestError  # noqa: E402
-from ugotme.runtime.manifest import GRAPH_ROLES, LABELS, Manifest, sha256_file, verify_hashes  # noqa: E402
+from ugotme.runtime.manifest import (DEFAULT_WEIGHTS_KEY, GRAPH_ROLES, LABELS, Manifest, sha256_file,  # noqa: E402
+                                     verify_hashes)
 
 REPO = Path(__file__).resolve().parents[1]
 MELD_DIR = REPO / ".." / "shared" / "data" / "meld"
@@ -37,8 +38,11 @@ def _meld() -> Path:
 def test_default_bundle_manifest(default_bundle):
     m = Manifest.load(default_bundle)
     assert m.labels == list(LABELS) and set(m.graphs) == set(GRAPH_ROLES)
+    stamped = {DEFAULT_WEIGHTS_KEY} if bw.default_weights() is not None else set()
     assert set(m.exporter_versions) == {"torch", "onnx", "onnxruntime", "transformers", "tokenizers",
-                                        "numpy", "ugotme"}
+                                        "numpy", "ugotme"} | stamped
+    if stamped:  # which shipped weights it was built from (the demo's cache checks it)
+        assert m.exporter_versions[DEFAULT_WEIGHTS_KEY] == sha256_file(bw.DEFAULT_WEIGHTS)
     assert "MiniLM" in m.graphs["text_encoder"].weights_source and m.graphs["text_encoder"].trained
     assert all(m.graphs[r].trained for r in ("mtcnn_pnet", "mtcnn_rnet", "mtcnn_onet"))
     if bw.default_weights() is None:
