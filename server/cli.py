@@ -118,8 +118,10 @@ def _keys(args: argparse.Namespace) -> int:
 
 def _register_demo(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     p = sub.add_parser("demo", help="the whole loop on this machine: server + robot client + a scripted dialogue",
-                       description="Builds the default bundle if missing (~/.cache/ugotme/default-bundle), "
-                                   "then streams a synthetic scene and a short dialogue on loopback.")
+                       description="Builds the default bundle if missing (~/.cache/ugotme/default-bundle; "
+                                   "rebuilt when the package ships other default weights than it was "
+                                   "built from), then streams a synthetic scene and a short dialogue "
+                                   "on loopback.")
     p.add_argument("--bundle", type=Path, help="serve this bundle instead of the cached default one")
     p.add_argument("--compat", action="store_true",
                    help="use the HumanoidVLE-compatible wire instead of the native protocol")
