@@ -39,12 +39,12 @@ from ugotme.runtime.manifest import (DEFAULT_WEIGHTS_KEY, LABELS, ROLE_FACE, ROL
                                      DetectorConfig, FacePreprocess, GraphSpec, Manifest, TextConfig,
                                      sha256_file)
 
-from .default_weights import minilm_dir
+from .default_weights import DEFAULT_FILE, minilm_dir
 from .onnx_io import ExportError, require
 
 log = logging.getLogger(__name__)
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "default_weights" / "vl2e_default.pt"
+DEFAULT_WEIGHTS = DEFAULT_FILE  # the shipped trained default (export/default_weights)
 MELD_ENV = "UGOTME_MELD_DIR"
 VARIANTS = ("reference", "masked")
 PADDINGS = ("exact", "dynamic")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -90,7 +91,7 @@ def cross_validate(logits: np.ndarray, gold: Sequence[int], groups: Sequence[int
     return out
 
 
-def calibrate_checkpoint(checkpoint: "Path", meld_dir: "Path", out: "Path", batch_size: int = 32,
+def calibrate_checkpoint(checkpoint: Path, meld_dir: Path, out: Path, batch_size: int = 32,
                          threads: int = 2) -> BiasFit:
     """Fit class offsets for a checkpoint written by ``ugotme train`` on its dev split (the same
     prompt, tokenizer and context as training), add them to ``classifier.bias`` and save to
@@ -99,13 +100,12 @@ def calibrate_checkpoint(checkpoint: "Path", meld_dir: "Path", out: "Path", batc
     import dataclasses
     import json
     import tempfile
-    from pathlib import Path
 
     import torch
 
     from . import meld
     from .checkpoint import load_checkpoint, save_checkpoint
-    from .train import TrainError, TrainOptions, _batches, _Runner, build_examples, text_config_for
+    from .train import TrainError, TrainOptions, _Runner, build_examples, example_logits, text_config_for
 
     torch.set_num_threads(max(1, threads))
     loaded = load_checkpoint(Path(checkpoint), fmt="ugotme")
@@ -127,10 +127,7 @@ def calibrate_checkpoint(checkpoint: "Path", meld_dir: "Path", out: "Path", batc
         dialogues = dialogues[:opts.limit_dialogues]
     examples = build_examples(dialogues, tokenizer, text_cfg)
     runner = _Runner(model, dataclasses.replace(opts, faces_dir="", bf16=False), None, examples, None)
-    logits = np.zeros((len(examples), model.config.num_labels))
-    with torch.no_grad():
-        for idx in _batches(examples, batch_size, np.random.default_rng(0), shuffle=False):
-            logits[idx] = runner.logits(idx).double().numpy()
+    logits = example_logits(runner, batch_size)
     gold = np.array([e.label for e in examples])
     fit = fit_class_bias(logits, gold)
     fit.folds = cross_validate(logits, gold, [e.dialogue_id for e in examples])

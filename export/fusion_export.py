@@ -30,6 +30,7 @@ import torch
 
 from ugotme.runtime.manifest import (ROLE_FUSION, FusionConfig, GateRecord, GraphSignature, GraphSpec,
                                      graph_signature)
+from ugotme.runtime.fusion import softmax
 from ugotme.runtime.sessions import SessionOptions, make_session
 from ugotme.runtime.text import pad_batch
 
@@ -267,12 +268,6 @@ def text_int8_logit_gates(vl2e: VL2E, fusion_file: Path, text_fp32: Path, text_i
     what = f"{len(rows)} real MELD prompts; fusion fp32 on int8 vs fp32 text states; random unit faces"
     return [agreement_gate("argmax VL2E logits, text int8 vs fp32", got, ref, INT8_AGREEMENT_MIN, what),
             prob_gate("VL2E probabilities, text int8 vs fp32", got, ref, INT8_MAX_PROB_DEV, what)]
-
-
-def softmax(logits: np.ndarray) -> np.ndarray:
-    z = np.asarray(logits, np.float64)
-    z = np.exp(z - z.max(-1, keepdims=True))
-    return z / z.sum(-1, keepdims=True)
 
 
 def prob_gate(name: str, got: np.ndarray, ref: np.ndarray, threshold: float, inputs: str) -> GateRecord:

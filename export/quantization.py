@@ -69,15 +69,7 @@ def quantize_static_qdq(fp32_path: Path, int8_path: Path, input_name: str,
 def median_latency_ms(path: Path, feeds: dict[str, np.ndarray], threads: int,
                       repeats: int = 20, warmup: int = 3) -> float:
     """Median wall time of one ``session.run`` in ms (explicit threads, spinning off)."""
-    sess = make_session(Path(path), SessionOptions(intra_op_threads=threads))
-    for _ in range(warmup):
-        sess.run(None, feeds)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        sess.run(None, feeds)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+    return paired_latency_ms([path], feeds, threads, rounds=repeats, warmup=warmup)[0]
 
 
 def session_outputs(path: Path, feeds: dict[str, np.ndarray], threads: int = 1) -> list[np.ndarray]:

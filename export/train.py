@@ -414,16 +414,22 @@ def _batches(examples: Sequence[Example], batch_size: int, rng: np.random.Genera
     return [batches[i] for i in rng.permutation(len(batches))]
 
 
-def evaluate_examples(runner: _Runner, batch_size: int) -> tuple[np.ndarray, F1Report]:
-    """Predicted labels (N,) and the F1 report over ``runner.examples``."""
+def example_logits(runner: _Runner, batch_size: int) -> np.ndarray:
+    """(N, num_labels) float32 logits over ``runner.examples`` (eval mode, no gradients)."""
     model = runner.model
     was_training = model.training
     model.eval()
-    preds = np.zeros(len(runner.examples), dtype=np.int64)
+    logits = np.zeros((len(runner.examples), model.config.num_labels), dtype=np.float32)
     with torch.no_grad():
         for idx in _batches(runner.examples, batch_size, np.random.default_rng(0), shuffle=False):
-            preds[idx] = runner.logits(idx).argmax(-1).numpy()
+            logits[idx] = runner.logits(idx).numpy()
     model.train(was_training)
+    return logits
+
+
+def evaluate_examples(runner: _Runner, batch_size: int) -> tuple[np.ndarray, F1Report]:
+    """Predicted labels (N,) and the F1 report over ``runner.examples``."""
+    preds = example_logits(runner, batch_size).argmax(-1)
     gold = np.array([e.label for e in runner.examples])
     return preds, f1_report(gold, preds)
 
