@@ -100,6 +100,10 @@ class TrainOptions:
     log_every: int = 50  # optimizer steps between progress lines
     resume: bool = False
     stop_after_epochs: int = 0  # >0: stop after this many epochs (an interruption; --resume goes on)
+    # >=2: after the last epoch, also try the mean of the trained weights at the ends of the last N
+    # epochs (all of them when fewer; checkpoint averaging); kept when its dev weighted-F1 beats the
+    # best single epoch.
+    average_last: int = 0
     command: str = ""  # the command line that started the run, recorded for the model card
 
     def __post_init__(self) -> None:
@@ -111,6 +115,14 @@ class TrainOptions:
             raise TrainError(f"padding {self.padding!r} not in ('dynamic', 'exact')")
         if self.variant == "reference" and self.padding != "exact":
             raise TrainError("the reference variant depends on padding: train it with padding='exact'")
+        if self.average_last < 0 or self.average_last == 1:
+            raise TrainError(f"average_last {self.average_last} must be 0 (off) or >= 2")
+
+    @property
+    def averaged_epochs(self) -> int:
+        """How many final epochs checkpoint averaging uses (0: off; a 1-epoch run has none)."""
+        n = min(self.average_last, self.epochs)
+        return n if n >= 2 else 0
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -124,7 +136,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                 warmup=0.05, grad_clip=10.0, train_text_layers=1, train_face_encoder=False,
                 variant="masked", padding="dynamic", hidden=256, heads=8, ffn=512,
                 vision_layers=2, cross_layers=2, dropout=0.1, max_tokens=256, max_frames=100,
-                bf16=True),
+                bf16=True, average_last=2),
 }
 
 
@@ -149,13 +161,36 @@ class EpochRecord:
 
 
 @dataclass
+class AverageRecord:
+    """The mean of the trained weights at the ends of ``epochs``, evaluated on dev."""
+
+    epochs: list[int]
+    dev_weighted_f1: float
+    dev_accuracy: float
+    dev_per_class: dict[str, float]
+    kept: bool  # True: it beat the best single epoch and is the checkpoint
+
+
+@dataclass
 class TrainResult:
     checkpoint: str
-    best_epoch: int
+    best_epoch: int  # the best single epoch, or the last averaged one when the average was kept
     best_dev_weighted_f1: float
     history: list[EpochRecord] = field(default_factory=list)
     seconds: float = 0.0
     utterances_with_faces: int = 0  # train + dev utterances that had a stored face sequence
+    average: Optional[AverageRecord] = None
+
+    @property
+    def best_model(self) -> str:
+        return describe_best(self.best_epoch, self.average if self.average and self.average.kept else None)
+
+
+def describe_best(best_epoch: int, kept_average: Optional[AverageRecord]) -> str:
+    """'epoch 4' or 'mean of epochs 4, 5': what the checkpoint holds."""
+    if kept_average is not None:
+        return "mean of epochs " + ", ".join(str(e) for e in kept_average.epochs)
+    return f"epoch {best_epoch}"
 
 
 def state_path(out: Path) -> Path:
@@ -536,8 +571,12 @@ def train(opts: TrainOptions) -> TrainResult:
     if opts.train_text_layers >= 0:
         for split, ex in splits.items():
             caches[split] = TextStateCache(model.context_encoder, ex, split_at, config.pad_id,
-                                           bf16=opts.bf16)
-    runners = {s: _Runner(model, opts, caches.get(s), ex, faces.get(s)) for s, ex in splits.items()}
+                                           bf16=opts.bf16 and split == "train")
+    # Dev picks the checkpoint, so it is evaluated in float32, the precision the bundle runs in:
+    # bfloat16 moved dev weighted-F1 by up to 0.2, more than the gaps between candidate epochs.
+    eval_opts = dataclasses.replace(opts, bf16=False)
+    runners = {s: _Runner(model, opts if s == "train" else eval_opts, caches.get(s), ex, faces.get(s))
+               for s, ex in splits.items()}
 
     optimizer = torch.optim.AdamW(_param_groups(model, opts), weight_decay=opts.weight_decay)
     steps_per_epoch = math.ceil(math.ceil(len(splits["train"]) / opts.batch_size) / opts.accumulation)
@@ -547,6 +586,8 @@ def train(opts: TrainOptions) -> TrainResult:
 
     history: list[EpochRecord] = []
     best_f1, best_epoch, start_epoch = -1.0, 0, 0
+    named_trainable = {n: p for n, p in model.named_parameters() if p.requires_grad}
+    averaging = _Averaging()
     if resume_state is not None:
         model.load_state_dict(resume_state["model"])
         optimizer.load_state_dict(resume_state["optimizer"])
@@ -555,6 +596,7 @@ def train(opts: TrainOptions) -> TrainResult:
         start_epoch = int(resume_state["epoch"])
         best_f1, best_epoch = float(resume_state["best_f1"]), int(resume_state["best_epoch"])
         history = [EpochRecord(**h) for h in resume_state["history"]]
+        averaging = _Averaging.from_state(resume_state)
         log.info("resumed after epoch %d (best dev w-F1 %.2f at epoch %d)", start_epoch, best_f1, best_epoch)
 
     loss_fn = nn.CrossEntropyLoss()
@@ -599,22 +641,97 @@ def train(opts: TrainOptions) -> TrainResult:
         if report.weighted_f1 > best_f1:
             best_f1, best_epoch = report.weighted_f1, epoch + 1
             _save_best(out, model, opts, text_cfg, history, best_epoch, best_f1)
+        if opts.averaged_epochs and epoch + 1 > opts.epochs - opts.averaged_epochs:
+            averaging.add(epoch + 1, named_trainable)
         _write_state(state_path(out), model, optimizer, scheduler, opts, epoch + 1, best_f1, best_epoch,
-                     history)
+                     history, averaging)
         if opts.stop_after_epochs and epoch + 1 - start_epoch >= opts.stop_after_epochs:
             log.info("stopping after epoch %d as asked (resume with --resume)", epoch + 1)
             break
     if not out.is_file():
         raise TrainError("no epoch ran (resumed a finished run without a checkpoint?)")
+    finished = bool(history) and history[-1].epoch == opts.epochs
+    if finished and opts.averaged_epochs and averaging.record is None:
+        averaging.evaluate(named_trainable, runners["dev"], max(opts.batch_size, 32), best_f1)
+        record = averaging.record
+        log.info("mean of the weights after epochs %s: dev w-F1 %.2f, acc %.2f (best single epoch %d: "
+                 "%.2f) -> %s\n%s", record.epochs, record.dev_weighted_f1, record.dev_accuracy, best_epoch,
+                 best_f1, "kept" if record.kept else "not kept",
+                 format_table(averaging.report, "dev, mean of epochs " + ", ".join(map(str, record.epochs))))
+        if record.kept:
+            best_f1, best_epoch = record.dev_weighted_f1, record.epochs[-1]
+            averaging.load_mean(named_trainable)
+            _save_best(out, model, opts, text_cfg, history, best_epoch, best_f1, record)
+        averaging.restore(named_trainable)  # the state keeps the last epoch's weights (resume goes on from them)
+        _write_state(state_path(out), model, optimizer, scheduler, opts, history[-1].epoch, best_f1,
+                     best_epoch, history, averaging)
     seconds = time.monotonic() - t_start
-    log.info("done in %.0f s: best dev w-F1 %.2f at epoch %d -> %s", seconds, best_f1, best_epoch, out)
-    return TrainResult(str(out), best_epoch, best_f1, history, seconds, with_faces)
+    result = TrainResult(str(out), best_epoch, best_f1, history, seconds, with_faces, averaging.record)
+    log.info("done in %.0f s: best dev w-F1 %.2f (%s) -> %s", seconds, best_f1, result.best_model, out)
+    return result
+
+
+class _Averaging:
+    """Running sum of the trained weights at the ends of the last epochs (checkpoint averaging)."""
+
+    def __init__(self, epochs: Optional[list[int]] = None, sums: Optional[dict[str, torch.Tensor]] = None,
+                 record: Optional[AverageRecord] = None) -> None:
+        self.epochs = list(epochs or [])
+        self.sums = dict(sums or {})
+        self.record = record
+        self.report: Optional[F1Report] = None  # set by evaluate (not kept in the state)
+        self._final: dict[str, torch.Tensor] = {}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> "_Averaging":
+        data = state.get("average") or {}
+        record = data.get("record")
+        return cls(data.get("epochs"), data.get("sums"), AverageRecord(**record) if record else None)
+
+    def to_state(self) -> dict[str, Any]:
+        record = json.loads(json.dumps(dataclasses.asdict(self.record))) if self.record else None
+        return {"epochs": list(self.epochs), "sums": self.sums, "record": record}
+
+    def add(self, epoch: int, params: dict[str, nn.Parameter]) -> None:
+        with torch.no_grad():
+            for name, p in params.items():
+                value = p.detach().float()
+                self.sums[name] = self.sums[name] + value if name in self.sums else value.clone()
+        self.epochs.append(epoch)
+
+    def mean(self, name: str) -> torch.Tensor:
+        return self.sums[name] / len(self.epochs)
+
+    def load_mean(self, params: dict[str, nn.Parameter]) -> None:
+        with torch.no_grad():
+            for name, p in params.items():
+                p.copy_(self.mean(name).to(p.dtype))
+
+    def evaluate(self, params: dict[str, nn.Parameter], dev: _Runner, batch_size: int, best_f1: float) -> None:
+        """Evaluate the mean on dev (the live weights are kept aside for ``restore``)."""
+        missing = sorted(set(params) - set(self.sums))
+        if missing:
+            raise TrainError(f"checkpoint averaging: no sum for {missing[:3]} (state from another run?)")
+        self._final = {n: p.detach().clone() for n, p in params.items()}
+        self.load_mean(params)
+        _, report = evaluate_examples(dev, batch_size)
+        self.report = report
+        self.record = AverageRecord(list(self.epochs), report.weighted_f1, report.accuracy,
+                                    dict(report.per_class), report.weighted_f1 > best_f1)
+
+    def restore(self, params: dict[str, nn.Parameter]) -> None:
+        with torch.no_grad():
+            for name, value in self._final.items():
+                params[name].copy_(value)
+        self._final = {}
 
 
 def _save_best(out: Path, model: VL2E, opts: TrainOptions, text_cfg: TextConfig,
-               history: list[EpochRecord], best_epoch: int, best_f1: float) -> None:
+               history: list[EpochRecord], best_epoch: int, best_f1: float,
+               average: Optional[AverageRecord] = None) -> None:
     extra = {"training": {"options": dataclasses.asdict(opts), "best_epoch": best_epoch,
-                          "best_dev_weighted_f1": best_f1,
+                          "best_dev_weighted_f1": best_f1, "best_model": describe_best(best_epoch, average),
+                          "average": dataclasses.asdict(average) if average else None,
                           "history": [dataclasses.asdict(h) for h in history],
                           "text_config": dataclasses.asdict(text_cfg), "labels": list(LABELS),
                           "torch": str(torch.__version__)}}
@@ -624,14 +741,14 @@ def _save_best(out: Path, model: VL2E, opts: TrainOptions, text_cfg: TextConfig,
 
 def _write_state(path: Path, model: VL2E, optimizer: torch.optim.Optimizer, scheduler: Any,
                  opts: TrainOptions, epoch: int, best_f1: float, best_epoch: int,
-                 history: list[EpochRecord]) -> None:
+                 history: list[EpochRecord], averaging: _Averaging) -> None:
     sched = scheduler.state_dict()  # plain data: lr_lambdas holds None for plain functions
     payload = {"format": STATE_FORMAT, "epoch": epoch, "best_f1": best_f1, "best_epoch": best_epoch,
                "history": [dataclasses.asdict(h) for h in history],
                "options": json.loads(json.dumps(dataclasses.asdict(opts))),
                "model": {k: v.detach().clone() for k, v in model.state_dict().items()},
                "optimizer": optimizer.state_dict(), "scheduler": sched,
-               "rng_torch": torch.get_rng_state()}
+               "rng_torch": torch.get_rng_state(), "average": averaging.to_state()}
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)

@@ -69,6 +69,10 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dropout", type=float)
     p.add_argument("--max-tokens", type=int)
     p.add_argument("--context-turns", type=int)
+    p.add_argument("--average-last", type=int,
+                   help="after the last epoch, also evaluate the mean of the weights at the ends of "
+                        "the last N epochs and keep it when its dev weighted-F1 is the best; 0: off "
+                        "(preset cpu: 2)")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
                    help="bfloat16 autocast (fast on CPUs with AMX/AVX512-BF16; fp32 master weights)")
     p.add_argument("--limit-dialogues", type=int, default=0,
@@ -97,7 +101,7 @@ def _run_train(args: argparse.Namespace) -> int:
     overrides = {k: getattr(args, k) for k in (
         "epochs", "batch_size", "accumulation", "lr", "lr_new", "weight_decay", "warmup", "grad_clip",
         "train_text_layers", "train_face_encoder", "variant", "padding", "hidden", "heads", "ffn",
-        "vision_layers", "cross_layers", "dropout", "max_tokens", "context_turns", "bf16")}
+        "vision_layers", "cross_layers", "dropout", "max_tokens", "context_turns", "bf16", "average_last")}
     try:
         opts = options_for_preset(
             args.preset, meld_dir=str(args.meld), text_encoder_dir=str(args.text_encoder),
@@ -112,7 +116,10 @@ def _run_train(args: argparse.Namespace) -> int:
     for h in result.history:
         log.info("epoch %d: loss %.4f dev w-F1 %.2f (%.0f s)", h.epoch, h.train_loss, h.dev_weighted_f1,
                  h.seconds)
-    log.info("best dev w-F1 %.2f (epoch %d) -> %s", result.best_dev_weighted_f1, result.best_epoch,
+    if result.average is not None:
+        log.info("mean of epochs %s: dev w-F1 %.2f (%s)", result.average.epochs,
+                 result.average.dev_weighted_f1, "kept" if result.average.kept else "not kept")
+    log.info("best dev w-F1 %.2f (%s) -> %s", result.best_dev_weighted_f1, result.best_model,
              result.checkpoint)
     return 0
 

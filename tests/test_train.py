@@ -4,8 +4,8 @@ frozen-layer path equals the full encoder, the default-weights packing round-tri
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.util
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -43,8 +43,10 @@ def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("train")
     full = train(_opts(tmp, "full"))
     first = train(_opts(tmp, "resumed", stop_after_epochs=1))
+    epoch1 = tmp / "after_epoch1.state.pt"  # the resumed run overwrites the state file
+    shutil.copyfile(state_path(Path(first.checkpoint)), epoch1)
     resumed = train(_opts(tmp, "resumed", resume=True))
-    return {"tmp": tmp, "full": full, "first": first, "resumed": resumed}
+    return {"tmp": tmp, "full": full, "first": first, "resumed": resumed, "epoch1_state": epoch1}
 
 
 def test_presets_hold_the_paper_recipe():
@@ -125,6 +127,78 @@ def test_resume_continues_exactly(runs):
     a = torch.load(state_path(Path(full.checkpoint)), weights_only=True)["model"]
     b = torch.load(state_path(Path(resumed.checkpoint)), weights_only=True)["model"]
     assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-5
+
+
+@pytest.mark.slow
+def test_checkpoint_averaging_is_the_mean_of_the_last_epochs(runs):
+    """TINY has 2 epochs and the cpu preset averages the last 2: the state's sums are those of the
+    weights after epoch 1 (the stopped run) and epoch 2; the checkpoint is the mean exactly when
+    the mean beat both epochs on dev."""
+    full, first, resumed = runs["full"], runs["first"], runs["resumed"]
+    assert full.average is not None and full.average.epochs == [1, 2]
+    assert 0 <= full.average.dev_weighted_f1 <= 100
+    best_single = max(h.dev_weighted_f1 for h in full.history)
+    assert full.average.kept == (full.average.dev_weighted_f1 > best_single)
+    assert first.average is None  # stopped after epoch 1: nothing averaged yet
+    assert resumed.average is not None and resumed.average.epochs == [1, 2]
+    assert resumed.average.dev_weighted_f1 == pytest.approx(full.average.dev_weighted_f1, abs=1e-6)
+
+    epoch1 = torch.load(runs["epoch1_state"], weights_only=True)["model"]
+    state = torch.load(state_path(Path(full.checkpoint)), weights_only=True)
+    resumed_sums = torch.load(state_path(Path(resumed.checkpoint)), weights_only=True)["average"]["sums"]
+    assert max(float((resumed_sums[k] - state["average"]["sums"][k]).abs().max()) for k in resumed_sums) < 1e-5
+    epoch2, sums = state["model"], state["average"]["sums"]
+    assert state["average"]["epochs"] == [1, 2] and state["average"]["record"]["kept"] == full.average.kept
+    # only what is trained is averaged: the top text layer and the fusion head
+    assert any(k.startswith("context_encoder.encoder.layer.5.") for k in sums) and "classifier.bias" in sums
+    assert not any(k.startswith(("context_encoder.encoder.layer.4.", "context_encoder.embeddings.",
+                                 "vision_encoder.")) for k in sums)
+    for k, total in sums.items():
+        torch.testing.assert_close(total, epoch1[k].float() + epoch2[k].float(), atol=1e-5, rtol=0)
+    ckpt = torch.load(full.checkpoint, weights_only=True)
+    training = ckpt["extra"]["training"]
+    if full.average.kept:
+        assert training["best_model"] == "mean of epochs 1, 2" and full.best_model == "mean of epochs 1, 2"
+        for k, total in sums.items():
+            torch.testing.assert_close(ckpt["model"][k].float(), total / 2, atol=1e-6, rtol=0)
+    else:
+        assert training["best_model"] == f"epoch {full.best_epoch}" and training["average"] is None
+        assert full.best_dev_weighted_f1 == best_single
+
+
+def test_averaging_sums_round_trip_and_restore(tmp_path):
+    from ugotme.export.train import _Averaging
+
+    lin = torch.nn.Linear(3, 2)
+    params = dict(lin.named_parameters())
+    snaps = []
+    avg = _Averaging()
+    for epoch, scale in ((4, 1.0), (5, 3.0)):
+        with torch.no_grad():
+            lin.weight.fill_(scale)
+            lin.bias.fill_(-scale)
+        snaps.append({k: v.detach().clone() for k, v in params.items()})
+        avg.add(epoch, params)
+    torch.save({"average": avg.to_state()}, tmp_path / "state.pt")  # as _write_state stores it
+    back = _Averaging.from_state(torch.load(tmp_path / "state.pt", weights_only=True))
+    assert back.epochs == [4, 5] and back.record is None
+    torch.testing.assert_close(back.mean("weight"), torch.full((2, 3), 2.0))
+    back._final = {k: v.detach().clone() for k, v in params.items()}
+    back.load_mean(params)
+    assert float(lin.bias.detach()[0]) == -2.0
+    back.restore(params)
+    torch.testing.assert_close(lin.weight.detach(), snaps[-1]["weight"])
+
+
+def test_average_last_options():
+    base = dict(meld_dir="m", text_encoder_dir="t", out="o")
+    assert options_for_preset("cpu", **base).averaged_epochs == 2
+    assert options_for_preset("cpu", epochs=1, **base).averaged_epochs == 0  # one epoch: nothing to average
+    assert options_for_preset("cpu", epochs=5, average_last=3, **base).averaged_epochs == 3
+    assert options_for_preset("cpu", epochs=2, average_last=4, **base).averaged_epochs == 2
+    assert options_for_preset("paper", **base).averaged_epochs == 0
+    with pytest.raises(TrainError, match="average_last"):
+        options_for_preset("cpu", average_last=1, **base)
 
 
 @pytest.mark.slow

@@ -198,6 +198,8 @@ def write_record(weights: Path = DEFAULT_FILE, summary: Optional[dict[str, Any]]
         "seed": options.get("seed"),
         "best_epoch": training.get("best_epoch"),
         "best_dev_weighted_f1": training.get("best_dev_weighted_f1"),
+        "best_model": training.get("best_model", f"epoch {training.get('best_epoch')}"),
+        "average": training.get("average"),
         "history": training.get("history", []),
         "options": options,
         "config": {k: v for k, v in data["config"].items() if k != "text_encoder_config"},
