@@ -765,7 +765,8 @@ def _read_state(path: Path, opts: TrainOptions) -> dict[str, Any]:
     state = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
         raise TrainError(f"{path}: not a training-state file")
-    stored = dict(state["options"])
+    # An option newer than the state file is read as its default (what that run did without it).
+    stored = {f.name: f.default for f in dataclasses.fields(TrainOptions)} | dict(state["options"])
     current = dataclasses.asdict(opts)
     diff = sorted(k for k in current if k not in _RESUME_FREE and stored.get(k) != current[k])
     if diff:

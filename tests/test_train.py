@@ -208,6 +208,12 @@ def test_resume_refuses_other_options(runs):
         train(_opts(tmp, "resumed", resume=True, lr_new=1e-2))
     with pytest.raises(TrainError, match="no training state"):
         train(_opts(tmp, "missing", resume=True))
+    # A state written before an option existed reads it as its default (average_last: 0, off).
+    old = torch.load(state_path(Path(runs["full"].checkpoint)), weights_only=True)
+    del old["options"]["average_last"]
+    torch.save(old, state_path(tmp / "old.pt"))
+    with pytest.raises(TrainError, match="average_last 0 -> 2"):
+        train(_opts(tmp, "old", resume=True))
 
 
 @pytest.mark.slow
