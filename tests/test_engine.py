@@ -296,21 +296,11 @@ def test_worker_strides_under_load_and_bounds_the_tail(face_bundle, face_jpegs):
         assert r.face_frames + r.frames_skipped == 30
 
 
-def find_default_bundle():
-    import os
-    from pathlib import Path
-
-    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "ugotme"
-    for cand in (os.environ.get("UGOTME_DEFAULT_BUNDLE"), cache / "default-bundle", cache / "default"):
-        if cand and (Path(cand) / "manifest.json").is_file():
-            return Path(cand)
-    pytest.skip("no default bundle built (ugotme export --default); set UGOTME_DEFAULT_BUNDLE")
-
-
-def test_default_bundle_end_to_end(face_jpegs, blank_jpeg):
-    """The real default bundle (real MTCNN, InceptionResnetV1, MiniLM): faces found in real-photo
-    scenes, text-only fallback in an empty room, worker and no-worker agree."""
-    bundle = find_default_bundle()
+def test_default_bundle_end_to_end(default_bundle, face_jpegs, blank_jpeg):
+    """The real default bundle (real MTCNN, InceptionResnetV1, MiniLM; built once per session by the
+    conftest fixture, so it runs on a fresh machine too): faces found in real-photo scenes,
+    text-only fallback in an empty room, worker and no-worker agree."""
+    bundle = default_bundle
     answers = []
     for worker in (True, False):
         with Engine.from_bundle(bundle, opts(worker=worker, vision_stride="off")) as eng:
