@@ -41,6 +41,9 @@ ROLE_FUSION = "fusion"
 # exporter_versions key of a default bundle: the sha256 of the shipped default weights it was
 # built from (the demo rebuilds its cached default bundle when the package ships other weights)
 DEFAULT_WEIGHTS_KEY = "default_weights_sha256"
+# where the shipped default weights lie inside the ugotme.export package (the demo locates them
+# without importing the exporter, which needs torch)
+DEFAULT_WEIGHTS_RELPATH = "default_weights/vl2e_default.pt"
 GRAPH_ROLES: tuple[str, ...] = (ROLE_PNET, ROLE_RNET, ROLE_ONET, ROLE_FACE, ROLE_TEXT, ROLE_FUSION)
 
 PRECISIONS: tuple[str, ...] = ("fp32", "int8")

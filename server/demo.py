@@ -23,7 +23,7 @@ from ..robot_client.script import ScriptTurn
 from ..robot_client.sources import SceneSource
 from ..robot_client.streamer import StreamOptions
 from ..runtime.errors import UGotMeError
-from ..runtime.manifest import DEFAULT_WEIGHTS_KEY, MANIFEST_NAME, Manifest, sha256_file
+from ..runtime.manifest import DEFAULT_WEIGHTS_KEY, DEFAULT_WEIGHTS_RELPATH, MANIFEST_NAME, Manifest, sha256_file
 from . import protocol as P
 from .engine_api import EngineLike, load_engine
 from .server import Server, ServerOptions
@@ -66,7 +66,7 @@ def shipped_default_weights() -> Optional[Path]:
     spec = importlib.util.find_spec("ugotme.export")
     if spec is None or not spec.submodule_search_locations:
         return None
-    path = Path(list(spec.submodule_search_locations)[0]) / "default_weights" / "vl2e_default.pt"
+    path = Path(list(spec.submodule_search_locations)[0]) / DEFAULT_WEIGHTS_RELPATH
     return path if path.is_file() else None
 
 

@@ -29,12 +29,12 @@ from typing import Any, Optional, Sequence
 import torch
 
 from ugotme.runtime.errors import UGotMeError
-from ugotme.runtime.manifest import sha256_file
+from ugotme.runtime.manifest import DEFAULT_WEIGHTS_RELPATH, sha256_file
 
 log = logging.getLogger(__name__)
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_FILE = HERE / "vl2e_default.pt"
+DEFAULT_FILE = HERE.parent / DEFAULT_WEIGHTS_RELPATH
 RECORD_FILE = HERE / "vl2e_default.json"
 PARTIAL_FORMAT = "ugotme-vl2e-partial"
 PARTIAL_VERSION = 1
