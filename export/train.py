@@ -658,9 +658,8 @@ def train(opts: TrainOptions) -> TrainResult:
                  "%.2f) -> %s\n%s", record.epochs, record.dev_weighted_f1, record.dev_accuracy, best_epoch,
                  best_f1, "kept" if record.kept else "not kept",
                  format_table(averaging.report, "dev, mean of epochs " + ", ".join(map(str, record.epochs))))
-        if record.kept:
+        if record.kept:  # the model holds the mean (evaluate loaded it)
             best_f1, best_epoch = record.dev_weighted_f1, record.epochs[-1]
-            averaging.load_mean(named_trainable)
             _save_best(out, model, opts, text_cfg, history, best_epoch, best_f1, record)
         averaging.restore(named_trainable)  # the state keeps the last epoch's weights (resume goes on from them)
         _write_state(state_path(out), model, optimizer, scheduler, opts, history[-1].epoch, best_f1,
@@ -708,7 +707,8 @@ class _Averaging:
                 p.copy_(self.mean(name).to(p.dtype))
 
     def evaluate(self, params: dict[str, nn.Parameter], dev: _Runner, batch_size: int, best_f1: float) -> None:
-        """Evaluate the mean on dev (the live weights are kept aside for ``restore``)."""
+        """Load the mean into ``params`` and evaluate it on dev (the live weights are kept aside
+        for ``restore``)."""
         missing = sorted(set(params) - set(self.sums))
         if missing:
             raise TrainError(f"checkpoint averaging: no sum for {missing[:3]} (state from another run?)")
