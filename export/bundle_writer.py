@@ -41,6 +41,7 @@ from ugotme.runtime.manifest import (DEFAULT_WEIGHTS_KEY, LABELS, ROLE_FACE, ROL
 
 from .default_weights import DEFAULT_FILE, minilm_dir
 from .onnx_io import ExportError, require
+from .reference_preprocess import NEUTRAL_NORM_OPTION, REFERENCE_TEXT_REPLACEMENTS, reference_face_preprocess
 
 log = logging.getLogger(__name__)
 
@@ -98,11 +99,16 @@ class ExportOptions:
     name: Optional[str] = None
     version: str = "0.1.0"
     meld_dir: Optional[Path] = None
+    # reference checkpoints: trained with the paper's train.vfeat_neutral_norm? None: as its 'opt' says
+    neutral_norm: Optional[bool] = None
 
     def __post_init__(self) -> None:
         sources = [self.default, self.paper_size, self.checkpoint is not None]
         if sum(sources) != 1:
             raise BundleError("give exactly one of --default, --paper-size or --checkpoint CKPT")
+        if self.neutral_norm is not None and (self.checkpoint is None or self.fmt == "ugotme"):
+            raise BundleError("--neutral-norm is for reference-format checkpoints only (ours record their "
+                              "own preprocessing)")
         if self.fmt not in FORMATS:
             raise BundleError(f"format {self.fmt!r} not in {FORMATS}")
         if self.variant is not None and self.variant not in VARIANTS:
@@ -190,6 +196,8 @@ class _Source:
     notes: dict[str, str] = field(default_factory=dict)
     tokenizer_record: Any = None  # TokenizerRecord written into the bundle folder already
     versions: dict[str, str] = field(default_factory=dict)  # added to the manifest's exporter_versions
+    face: Optional[FacePreprocess] = None  # None: ours, FacePreprocess(max_frames=...)
+    text_replacements: list[tuple[str, str]] = field(default_factory=list)  # TextConfig.text_replacements
 
 
 def build_bundle(opts: ExportOptions) -> Manifest:
@@ -232,7 +240,9 @@ def _build_into(tmp: Path, opts: ExportOptions, progress: _Progress) -> Manifest
                                      "whitespace word on MELD dev")
     else:
         record = export_tokenizer(src.tokenizer_dir, tmp)
-    text_cfg = record.text_config(max_tokens=cfg.text_max_tokens, hidden_size=cfg.text_hidden)
+    text_cfg = dataclasses.replace(record.text_config(max_tokens=cfg.text_max_tokens, hidden_size=cfg.text_hidden),
+                                   text_replacements=list(src.text_replacements))
+    face_cfg = src.face or FacePreprocess(max_frames=cfg.max_frames)
     _check_tokenizer_matches(record, cfg)
     tokenizer = Tokenizer.from_file(tmp / record.file, text_cfg)
     rows, texts, text_desc = _real_prompts(tokenizer, text_cfg, meld)
@@ -247,10 +257,10 @@ def _build_into(tmp: Path, opts: ExportOptions, progress: _Progress) -> Manifest
     graphs: dict[str, GraphSpec] = dict(export_mtcnn(tmp, int8=opts.int8))
 
     progress.step("face encoder")
-    faces = real_face_inputs(count=51)[:cfg.max_frames]  # 51 crops + 50 deltas, like real frames
+    faces = real_face_inputs(count=51, face=face_cfg)[:cfg.max_frames]  # 51 crops + 50 deltas, like real frames
     graphs[ROLE_FACE] = export_face_encoder(model.vision_encoder, tmp, int8=opts.int8, calib_faces=None,
                                             real_faces=None, trained=src.trained[ROLE_FACE],
-                                            weights_source=src.weights_source[ROLE_FACE])
+                                            weights_source=src.weights_source[ROLE_FACE], face=face_cfg)
 
     progress.step(f"fusion ({cfg.variant} variant, {src.padding} padding)")
     text_file = tmp / text_spec.files["fp32"].file
@@ -280,7 +290,7 @@ def _build_into(tmp: Path, opts: ExportOptions, progress: _Progress) -> Manifest
         bundle_name=name, bundle_version=opts.version,
         created_utc=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         exporter_versions=exporter_versions() | src.versions, labels=list(LABELS), graphs=graphs,
-        detector=DetectorConfig(), face=FacePreprocess(max_frames=cfg.max_frames), text=text_cfg,
+        detector=DetectorConfig(), face=face_cfg, text=text_cfg,
         fusion=fusion_cfg, extra_files={record.file: record.sha256},
         description=src.description + (f" UNTRAINED components: {', '.join(untrained)}." if untrained else "")
         + f" Real-text gates: {text_desc}.")
@@ -433,18 +443,50 @@ def _checkpoint_source(opts: ExportOptions) -> _Source:
         tok_dir = _tokenizer_dir_for(model.config)
     trained, source = _trained_flags(loaded.info.get("extra", {}) or {},
                                      f"{loaded.fmt}-format checkpoint {Path(opts.checkpoint).name}")
+    face: Optional[FacePreprocess] = None
+    replacements: list[tuple[str, str]] = []
+    notes: dict[str, str] = {}
     if loaded.fmt == "reference":
         trained = {ROLE_TEXT: True, ROLE_FACE: True, ROLE_FUSION: True}
+        neutral, said = _reference_neutral_norm(opts, loaded)
+        face = reference_face_preprocess(neutral_norm=neutral, max_frames=model.config.max_frames)
+        replacements = list(REFERENCE_TEXT_REPLACEMENTS)
+        notes[ROLE_FACE] = (f"inputs as the paper's training code made them (BGR, /127.5, "
+                            f"{face.neutral_normalisation}: {said})")
     if opts.face_encoder_weights is not None:
-        face, face_trained, _ = _face_encoder(opts)
-        model.vision_encoder = face
+        face_model, face_trained, _ = _face_encoder(opts)
+        model.vision_encoder = face_model
         trained[ROLE_FACE] = face_trained
     padding = opts.padding or ("dynamic" if model.config.variant == "masked" else "exact")
     desc = f"Bundle from the {loaded.fmt}-format checkpoint {Path(opts.checkpoint).name}"
+    if loaded.form:
+        desc += f" ({loaded.form})"
     if loaded.dropped_keys:
         desc += f" ({len(loaded.dropped_keys)} unused keys dropped)"
     return _Source(model, Path(tok_dir), trained, {r: source for r in (ROLE_TEXT, ROLE_FACE, ROLE_FUSION)},
-                   padding, desc + ".")
+                   padding, desc + ".", notes=notes, face=face, text_replacements=replacements)
+
+
+def _reference_neutral_norm(opts: ExportOptions, loaded: Any) -> tuple[bool, str]:
+    """Whether the reference checkpoint was trained with neutral normalisation, and whence that is known."""
+    section, key = NEUTRAL_NORM_OPTION
+    opt_section = loaded.options.get(section)
+    stored = opt_section.get(key) if isinstance(opt_section, dict) else None
+    option = f"{section}.{key}"
+    if opts.neutral_norm is not None:
+        said = f"--neutral-norm {'on' if opts.neutral_norm else 'off'}"
+        if stored is not None and bool(stored) != opts.neutral_norm:
+            log.warning("%s overrides the checkpoint's %s=%r", said, option, stored)
+        log.info("neutral normalisation %s: from the export flag (%s)", "on" if opts.neutral_norm else "off", said)
+        return opts.neutral_norm, said
+    if stored is None:
+        raise BundleError(f"the checkpoint ({loaded.form}) does not record {option} (whether it was trained with "
+                          "neutral normalisation); say it with --neutral-norm on|off")
+    if not isinstance(stored, (bool, int)):
+        raise BundleError(f"the checkpoint's {option} is {stored!r}, not a number or bool; say it with "
+                          "--neutral-norm on|off")
+    log.info("neutral normalisation %s: from the checkpoint's %s=%r", "on" if stored else "off", option, stored)
+    return bool(stored), f"the checkpoint's {option}={stored!r}"
 
 
 def _tokenizer_dir_for(cfg: Any) -> Path:

@@ -26,6 +26,11 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
         description="Write a bundle (ONNX graphs, tokenizer.json, manifest.json) that the torch-free "
                     "runtime serves. Every graph is checked against its PyTorch module at export "
                     "(parity gates, recorded in the manifest). Give exactly one weight source.",
+        epilog="A reference-format (paper code) checkpoint is accepted in three forms: the training file "
+               "torch.save({'opt': cfg, 'model': state_dict, 'optimizer': ...}) (read without omegaconf and "
+               "without running its pickled objects), {'model': state_dict}, or the bare state_dict. "
+               "Example: ugotme export --checkpoint vle_model.pth --text-encoder sup-simcse-roberta-large/ "
+               "--out bundles/paper --int8",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", type=Path, required=True, help="bundle folder to create (must not exist)")
     src = p.add_mutually_exclusive_group(required=True)
@@ -46,8 +51,13 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="InceptionResnetV1 state dict (e.g. facenet-pytorch's VGGFace2 file) replacing the "
                         "source's face encoder")
     p.add_argument("--trust-pickle", action="store_true",
-                   help="allow unpickling arbitrary Python objects in the checkpoint (the reference files "
-                        "pickle an omegaconf config): only for files you trust, it can run code")
+                   help="unpickle in full a checkpoint that holds Python objects outside its opt/optimizer "
+                        "parts (the paper's training files never need this): only for files you trust, it "
+                        "can run code")
+    p.add_argument("--neutral-norm", choices=("on", "off"), default=None,
+                   help="reference checkpoints: whether it was trained with the paper's "
+                        "train.vfeat_neutral_norm (faces minus the neutral face, uint8); default: what the "
+                        "file's opt says (required when the file has no opt)")
     p.add_argument("--variant", choices=VARIANTS, default=None,
                    help="fusion variant: 'reference' reproduces the paper's logits (padding-dependent), "
                         "'masked' uses key-padding masks (exact at any length, faster); default: the "
@@ -76,7 +86,8 @@ def options_from_args(args: argparse.Namespace):
                          face_encoder_weights=args.face_encoder_weights, int8=args.int8,
                          trust_pickle=args.trust_pickle, variant=args.variant, padding=args.padding,
                          overwrite=args.overwrite, name=args.name, version=args.version,
-                         meld_dir=args.meld_dir)
+                         meld_dir=args.meld_dir,
+                         neutral_norm=None if args.neutral_norm is None else args.neutral_norm == "on")
 
 
 def run(args: argparse.Namespace) -> int:

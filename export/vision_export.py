@@ -19,7 +19,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ugotme.runtime.manifest import (ROLE_ONET, ROLE_PNET, ROLE_RNET, GateRecord, GraphSpec,
+from ugotme.runtime.manifest import (ROLE_ONET, ROLE_PNET, ROLE_RNET, FacePreprocess, GateRecord, GraphSpec,
                                      graph_signature)
 
 from .mtcnn_nets import ONet, PNet, RNet, load_mtcnn_nets, weights_source
@@ -299,46 +299,51 @@ INT8_FACE_REL = 0.15  # face encoder int8: deviation at most 15 % of the median 
 
 
 def real_face_inputs(image: np.ndarray | None = None, *, count: int = 8, seed: int = 0,
-                     detector: TorchMTCNN | None = None) -> np.ndarray:
+                     detector: TorchMTCNN | None = None, face: FacePreprocess | None = None) -> np.ndarray:
     """Real face-encoder inputs from a photo (default the astronaut): (2 * count - 1, 3, 160, 160)
-    float32 RGB.
+    float32, as the runtime feeds them under ``face`` (default ``FacePreprocess()``).
 
     The detected face is cropped ``count`` times with small random shifts and scales (as frames
-    of one utterance would), through the runtime's own ``FacePreprocessor`` (manifest
-    ``FacePreprocess``: [-1, 1) RGB); then the neutral-normalised deltas ``crop_k - crop_0``
-    (k >= 1, range [-2, 2]) that the runtime feeds with ``delta_first_face`` are appended.
+    of one utterance would), through the runtime's own ``FacePreprocessor``; then the crops k >= 1
+    after the runtime's ``NeutralNormaliser`` (neutral: crop 0) are appended (for neutral mode
+    "none", ``count - 1`` more crops instead).
     """
-    from ugotme.runtime.face_preprocess import FacePreprocessor
-    from ugotme.runtime.manifest import FacePreprocess
+    from ugotme.runtime.face_preprocess import FacePreprocessor, NeutralNormaliser
 
+    face = face or FacePreprocess()
     image = astronaut_image() if image is None else image
     boxes = (detector or TorchMTCNN()).detect(image)[0]
     if len(boxes) == 0:
         raise ExportError("no face found in the photo for the face-encoder gates")
     x1, y1, x2, y2 = (float(v) for v in boxes[0])
     rng = np.random.default_rng(seed)
-    pre = FacePreprocessor(FacePreprocess())
+    pre = FacePreprocessor(face)
+    plain = face.neutral_normalisation == "none"
     crops = []
-    for k in range(count):
+    for k in range(2 * count - 1 if plain else count):
         dx, dy = (rng.uniform(-0.08, 0.08, 2) * (x2 - x1)) if k else (0.0, 0.0)
         s = rng.uniform(0.92, 1.1) if k else 1.0
         cx, cy = (x1 + x2) / 2 + dx, (y1 + y2) / 2 + dy
         hw, hh = s * (x2 - x1) / 2, s * (y2 - y1) / 2
         crops.append(pre.preprocess(image, (cx - hw, cy - hh, cx + hw, cy + hh), channel_order="RGB"))
     faces = np.stack(crops)
-    return np.concatenate([faces, faces[1:] - faces[:1]]).astype(np.float32)
+    if plain:
+        return faces
+    deltas = NeutralNormaliser(face).apply(faces)
+    return np.concatenate([faces, deltas[1:]]).astype(np.float32)
 
 
 def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
                         calib_faces: np.ndarray | None, real_faces: np.ndarray | None,
                         trained: bool, weights_source: str, measure_speed: bool = False,
-                        seed: int = 0) -> GraphSpec:
+                        seed: int = 0, face: FacePreprocess | None = None) -> GraphSpec:
     """Export the face encoder as ``face_encoder.onnx`` (dynamic batch) with parity gates.
 
-    model: (N, 3, 160, 160) float32 RGB in [-2, 2] (faces or neutral deltas) -> (N, 512).
+    model: (N, 3, 160, 160) float32 in [-2, 2], the bundle's channel order (faces or neutral deltas) -> (N, 512).
     calib_faces: real inputs for int8 calibration; real_faces: real inputs for the gates (keep
-    them disjoint from ``calib_faces``). None: crops and deltas of the astronaut photo (different
-    jitter seeds for the two sets). int8: static QDQ, kept only if, against fp32 on
+    them disjoint from ``calib_faces``). None: crops and deltas of the astronaut photo as the
+    bundle's ``face`` preprocessing makes them (different jitter seeds for the two sets).
+    int8: static QDQ, kept only if, against fp32 on
     ``real_faces``, cosine >= 0.98, max abs deviation <= 0.05 and the largest embedding
     deviation is <= 15 % of the median distance between different inputs' embeddings (a
     randomly initialised encoder maps all faces to nearly one vector, so int8 noise is as large
@@ -355,7 +360,7 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
     in_name = sig.inputs[0].name
     detector = TorchMTCNN() if real_faces is None or (int8 and calib_faces is None) else None
     if real_faces is None:
-        real_faces = real_face_inputs(count=5, seed=seed + 1, detector=detector)
+        real_faces = real_face_inputs(count=5, seed=seed + 1, detector=detector, face=face)
     real_desc = f"{len(real_faces)} real face crops/deltas (astronaut photo)"
     gen = torch.Generator().manual_seed(seed)
     example = torch.rand(2, 3, 160, 160, generator=gen) * 2 - 1
@@ -373,7 +378,7 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
     if not int8:
         return spec
     if calib_faces is None:
-        calib_faces = real_face_inputs(count=8, seed=seed + 2, detector=detector)
+        calib_faces = real_face_inputs(count=8, seed=seed + 2, detector=detector, face=face)
     rel8 = graph_name(ROLE_FACE, "int8")
     path8 = quantize_static_qdq(path, bundle_dir / rel8, in_name, _chunks(calib_faces, 4))
     spec.notes = (f"int8: static QDQ (U8S8, per-channel weights, MinMax) calibrated on "

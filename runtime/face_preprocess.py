@@ -11,10 +11,15 @@ output crop, so the box grows by ``margin * box_side / (crop_size - margin)`` so
 total (half on each side); the window is then truncated to integers and clipped to the frame.
 The default margin is 0 (the plain detector box).
 
-Neutral normalisation (person-specific, DESIGN.md section 1): with ``neutral_normalisation ==
-"delta_first_face"`` the encoder sees ``face - neutral`` (float32, range [-2, 2]), where neutral is
-a registered neutral face of the known person if one is given, otherwise the first face of the
-utterance's sequence (so that face's own delta is all zeros); ``"none"`` passes faces through.
+``interpolation == "area_down_cubic_up"`` is the paper's training rule: INTER_AREA when the crop
+window is taller than ``crop_size``, INTER_CUBIC otherwise.
+
+Neutral normalisation (person-specific, DESIGN.md section 1), against a registered neutral face of
+the known person if one is given, otherwise the first face of the utterance's sequence (so that
+face's own delta is zero): ``"delta_first_face"``: the encoder sees ``face - neutral`` of the scaled
+faces (float32, [-2, 2]); ``"uint8_wrap_delta_first_face"``: it sees ``scaled((x - n) mod 256)`` of
+the uint8 crops x and n, the wrapping uint8 subtraction of the paper's training code; ``"none"``
+passes faces through.
 """
 
 from __future__ import annotations
@@ -28,13 +33,14 @@ import numpy as np
 
 from .errors import ManifestError, UGotMeError
 from .jpeg import CHANNEL_ORDERS
-from .manifest import FacePreprocess
+from .manifest import NEUTRAL_MODES, FacePreprocess
 
 log = logging.getLogger(__name__)
 
-INTERPOLATIONS = {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR, "bilinear": cv2.INTER_LINEAR,
-                  "cubic": cv2.INTER_CUBIC, "nearest": cv2.INTER_NEAREST, "lanczos": cv2.INTER_LANCZOS4}
-NEUTRAL_MODES: tuple[str, ...] = ("delta_first_face", "none")
+# cv2 filter per rule; None: "area_down_cubic_up", chosen per crop by its height
+INTERPOLATIONS: dict[str, Optional[int]] = {
+    "area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR, "bilinear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC,
+    "nearest": cv2.INTER_NEAREST, "lanczos": cv2.INTER_LANCZOS4, "area_down_cubic_up": None}
 
 Box = Sequence[float]
 
@@ -95,7 +101,10 @@ class FacePreprocessor:
         region = image[win.y0:win.y1, win.x0:win.x1]
         if region.strides[1] < 0 or region.strides[2] < 0:
             region = np.ascontiguousarray(region)  # cv2 needs positive strides (small copy)
-        return cv2.resize(region, (self.size, self.size), interpolation=self._interp)
+        interp = self._interp
+        if interp is None:  # the paper's rule: shrink with INTER_AREA, enlarge with INTER_CUBIC
+            interp = cv2.INTER_AREA if region.shape[0] > self.size else cv2.INTER_CUBIC
+        return cv2.resize(region, (self.size, self.size), interpolation=interp)
 
     def preprocess(self, image: np.ndarray, box: Box, channel_order: str = "BGR",
                    out: Optional[np.ndarray] = None) -> np.ndarray:
@@ -151,6 +160,8 @@ class NeutralNormaliser:
             raise ManifestError(f"face.neutral_normalisation {config.neutral_normalisation!r} not in {NEUTRAL_MODES}")
         self.mode = config.neutral_normalisation
         self.shape = (3, int(config.crop_size), int(config.crop_size))
+        self._offset = np.float32(config.pixel_offset)
+        self._scale = np.float32(config.pixel_scale)
         self._neutral = np.zeros(self.shape, np.float32)
         self._have_neutral = False
         self.registered = False  # True: the neutral face came from the caller, not the sequence
@@ -174,9 +185,9 @@ class NeutralNormaliser:
     def apply(self, faces: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
         """Faces of the utterance in sequence order, (N, 3, S, S) float32 preprocessed.
 
-        Returns (N, 3, S, S) float32: ``faces - neutral`` (in [-2, 2]) or, for "none", ``faces``
-        itself (no copy). The first face ever seen since reset() becomes the neutral face when
-        none was registered. ``out`` may be ``faces`` (in place) or a preallocated array.
+        Returns (N, 3, S, S) float32: the mode's delta (module docstring) or, for "none",
+        ``faces`` itself (no copy). The first face ever seen since reset() becomes the neutral face
+        when none was registered. ``out`` may be ``faces`` (in place) or a preallocated array.
         """
         if faces.ndim != 4 or faces.shape[1:] != self.shape or faces.dtype != np.float32:
             raise ValueError(f"faces must be (N, {', '.join(map(str, self.shape))}) float32, got {faces.shape} {faces.dtype}")
@@ -192,7 +203,21 @@ class NeutralNormaliser:
             out = np.empty_like(faces)
         if len(faces):
             np.subtract(faces, self._neutral, out=out)
+            if self.mode == "uint8_wrap_delta_first_face":
+                self._wrap(out)
         return out
+
+    def _wrap(self, delta: np.ndarray) -> None:
+        """Scaled-face differences -> scaled((x - n) mod 256), in place.
+
+        Preprocessed faces are ``(x - offset) * scale`` of integer pixels, so ``delta / scale``
+        is the integer ``x - n`` up to float rounding (far below 0.5): rounding recovers it exactly.
+        """
+        np.divide(delta, self._scale, out=delta)
+        np.rint(delta, out=delta)
+        np.mod(delta, np.float32(256), out=delta)
+        np.subtract(delta, self._offset, out=delta)
+        np.multiply(delta, self._scale, out=delta)
 
 
 __all__ = ["FacePreprocessor", "NeutralNormaliser", "CropWindow", "EmptyCropError", "INTERPOLATIONS",

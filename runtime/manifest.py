@@ -47,6 +47,17 @@ DEFAULT_WEIGHTS_RELPATH = "default_weights/vl2e_default.pt"
 GRAPH_ROLES: tuple[str, ...] = (ROLE_PNET, ROLE_RNET, ROLE_ONET, ROLE_FACE, ROLE_TEXT, ROLE_FUSION)
 
 PRECISIONS: tuple[str, ...] = ("fp32", "int8")
+# Neutral normalisation modes (FacePreprocess.neutral_normalisation):
+#   "delta_first_face": the encoder sees scaled(face) - scaled(neutral), a float delta in [-2, 2];
+#   "uint8_wrap_delta_first_face": it sees scaled((face - neutral) mod 256), the uint8 subtraction
+#       of the paper's training code (numpy wraps it), in the crop's pixel range;
+#   "none": faces as they are.
+# The neutral is a registered neutral face of the known person, else the sequence's first face.
+NEUTRAL_MODES: tuple[str, ...] = ("delta_first_face", "uint8_wrap_delta_first_face", "none")
+# Crop resize rules (FacePreprocess.interpolation): one cv2 filter, or "area_down_cubic_up" (the
+# paper's training code: INTER_AREA when the crop is taller than crop_size, INTER_CUBIC otherwise).
+INTERPOLATION_NAMES: tuple[str, ...] = ("area", "linear", "bilinear", "cubic", "nearest", "lanczos",
+                                        "area_down_cubic_up")
 DTYPES: tuple[str, ...] = ("float32", "int64")
 
 
@@ -188,11 +199,11 @@ class FacePreprocess:
 
     crop_size: int = 160
     margin: int = 0  # margin in pixels of the output crop, as facenet-pytorch extract_face (default 0)
-    interpolation: str = "area"  # cv2 resize of the box crop
-    channel_order: str = "RGB"
+    interpolation: str = "area"  # resize of the box crop: one of INTERPOLATION_NAMES
+    channel_order: str = "RGB"  # the order the face encoder sees ("BGR": the paper's training code)
     pixel_offset: float = 127.5
     pixel_scale: float = 0.0078125  # (x - offset) * scale: [-1, 1) as InceptionResnetV1 was trained
-    neutral_normalisation: str = "delta_first_face"  # "delta_first_face" | "none"
+    neutral_normalisation: str = "delta_first_face"  # one of NEUTRAL_MODES
     max_frames: int = 100
     min_confidence: float = 0.9  # active-speaker candidates
     min_size: int = 40  # pixels, shorter box side
@@ -225,6 +236,10 @@ class TextConfig:
     mask_id: int
     hidden_size: int
     context_turns: int = 8
+    # Applied in order to every turn's text before the prompt is built (training, eval and runtime
+    # alike: runtime.text.build_input_ids); [] = the text as given. Reference exports record the
+    # paper's data code (export/reference_preprocess.py), our checkpoints what their training used.
+    text_replacements: list[tuple[str, str]] = field(default_factory=list)
     training_prompt: PromptTemplate = field(default_factory=lambda: PromptTemplate(
         "{speaker}:{text}", "For utterance:", "{speaker} feels {mask}"))
     deployment_prompt: PromptTemplate = field(default_factory=lambda: PromptTemplate(
@@ -314,8 +329,14 @@ class Manifest:
             raise ManifestError(f"fusion.variant {self.fusion.variant!r}")
         if self.fusion.padding not in ("exact", "dynamic"):
             raise ManifestError(f"fusion.padding {self.fusion.padding!r}")
-        if self.face.neutral_normalisation not in ("delta_first_face", "none"):
-            raise ManifestError(f"face.neutral_normalisation {self.face.neutral_normalisation!r}")
+        if self.face.neutral_normalisation not in NEUTRAL_MODES:
+            raise ManifestError(f"face.neutral_normalisation {self.face.neutral_normalisation!r} not in "
+                                f"{NEUTRAL_MODES}")
+        if self.face.interpolation not in INTERPOLATION_NAMES:
+            raise ManifestError(f"face.interpolation {self.face.interpolation!r} not in {INTERPOLATION_NAMES}")
+        for pair in self.text.text_replacements:
+            if not pair[0]:
+                raise ManifestError(f"text.text_replacements: empty search string in {pair!r}")
 
     def all_files(self) -> dict[str, str]:
         """Every file of the bundle (relative path -> sha256), graphs and extras."""

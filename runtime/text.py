@@ -14,8 +14,9 @@ needs only ``tokenizers`` and numpy). The layout reproduces the reference's SPCL
     ids      = [bos] + turn_lidx + ... + turn_idx + query + turn_idx + suffix
     ids      = ids[-max_tokens:]                             (left truncation: keeps the last tokens)
 
-Note that, as in the reference, the current turn appears twice: last in the context and again
-after the query prefix. The caller pads: ``pad_batch`` to ``max_tokens`` with ``pad_id`` (exact
+Every turn's text first goes through ``normalise_text`` (the manifest's ``text_replacements``, as the
+paper's data code normalises each MELD utterance). Note that, as in the reference, the current turn
+appears twice: last in the context and again after the query prefix. The caller pads: ``pad_batch`` to ``max_tokens`` with ``pad_id`` (exact
 mode, as in training) or to the batch's longest row (dynamic mode).
 
 Huge text: a turn's text longer than ``MAX_CHARS_PER_TOKEN * max_tokens`` characters is cut to its
@@ -47,7 +48,7 @@ CONTEXT_ALLOWANCE = 8
 # tokenising so a huge text costs bounded time. The kept tail is far longer than max_tokens tokens.
 MAX_CHARS_PER_TOKEN = 32
 
-__all__ = ["Tokenizer", "Turn", "DialogueContext", "build_input_ids", "pad_batch", "render",
+__all__ = ["Tokenizer", "Turn", "DialogueContext", "build_input_ids", "normalise_text", "pad_batch", "render",
            "infer_text_config", "CONTEXT_ALLOWANCE", "MAX_CHARS_PER_TOKEN"]
 
 
@@ -149,6 +150,13 @@ def _clip_text(text: str, max_chars: int) -> str:
     return text if len(text) <= max_chars else text[-max_chars:]
 
 
+def normalise_text(text: str, text_cfg: TextConfig) -> str:
+    """``text`` with the bundle's ``text_replacements`` applied in order (the one place they apply)."""
+    for old, new in text_cfg.text_replacements:
+        text = text.replace(old, new)
+    return text
+
+
 def render(template: str, *, text: str = "", speaker: Optional[str] = None, mask: str = "") -> str:
     """Fill ``{text}``, ``{speaker}``, ``{mask}`` in a template (values are not re-parsed)."""
     if "{speaker}" in template and speaker is None:
@@ -173,8 +181,8 @@ def build_input_ids(tokenizer: Tokenizer, context_turns: Sequence[Turn], current
     # Only the last k previous turns can enter (lidx >= idx - k); slicing first gives the same lidx.
     turns = list(context_turns)[-k:] if k else []
     turns.append(current)
-    rendered = [render(template.turn, text=_clip_text(t.text, max_chars), speaker=t.speaker)
-                for t in turns]
+    rendered = [render(template.turn, text=_clip_text(normalise_text(t.text, text_cfg), max_chars),
+                       speaker=t.speaker) for t in turns]
     suffix = render(template.suffix, speaker=current.speaker, mask=tokenizer.mask_token)
     encoded = tokenizer.encode_many(rendered + [template.query_prefix, suffix])
     utt_ids = [e[1:] for e in encoded[:len(turns)]]

@@ -78,21 +78,51 @@ def reference_state_dict(text_dir: Path, seed: int = 0) -> dict[str, torch.Tenso
     return out
 
 
-def make_reference_checkpoint(path: Path, text_dir: Path, *, pickled: bool = False,
-                              seed: int = 0) -> dict[str, torch.Tensor]:
-    """Write a reference-format checkpoint to ``path`` and return its state dict.
-
-    pickled=False: ``{'model': state_dict}`` (loads with weights_only=True).
-    pickled=True: also an ``opt`` object (pickled class instance, like the real omegaconf config)
-    and an ``optimizer`` entry, as the released reference checkpoint has.
-    """
+def make_reference_checkpoint(path: Path, text_dir: Path, *, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Write ``{'model': state_dict}`` (reference format, loads with weights_only=True) to ``path``
+    and return the state dict (``write_training_file`` writes the paper's own way)."""
     state = reference_state_dict(text_dir, seed)
-    payload: dict[str, Any] = {"model": state}
-    if pickled:
-        payload["opt"] = OptStandIn()
-        payload["optimizer"] = {"state": {}, "param_groups": [{"lr": 4e-7, "weight_decay": 0.05}]}
-    torch.save(payload, Path(path))
+    torch.save({"model": state}, Path(path))
     return state
+
+
+def add_fitting_tokenizer(text_dir: Path, meld_dir: Path) -> Any:
+    """Give ``text_dir`` a tokenizer that fits SMALL_ROBERTA's 1000-entry vocabulary (a MELD BPE of
+    900 tokens, pad id 1); returns its TokenizerRecord."""
+    import json
+
+    from ugotme.export.tokenizer_export import train_meld_bpe
+
+    rec = train_meld_bpe(meld_dir, text_dir, vocab_size=900)
+    assert rec.vocab_size <= SMALL_ROBERTA["vocab_size"] and rec.pad_id == 1
+    (Path(text_dir) / "tokenizer_config.json").write_text(json.dumps({"tokenizer_class": "RobertaTokenizer"}))
+    return rec
+
+
+def paper_config(neutral_norm: int) -> Any:
+    """An omegaconf DictConfig shaped like the paper's conf/config.yaml (needs omegaconf to WRITE)."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.create({
+        "cwd": "${hydra:runtime.cwd}", "seed": 1111,
+        "data": {"num_labels": 7, "context_max_len": 256, "context_pad_value": 1, "vision_utt_max_len": 100,
+                 "transform": {"mean": [0.5, 0.5, 0.5], "std": [0.5, 0.5, 0.5]}},
+        "model": {"text_encoder": {"pretrained_path": "princeton-nlp/sup-simcse-roberta-large"},
+                  "transformers": {"hidden_size": 768}},
+        "train": {"vfeat_neutral_norm": neutral_norm, "vfeat_no_face_ext": 0, "lr": 4e-7,
+                  "save_model_path": "${cwd}/saved_model"},
+    })
+
+
+def write_training_file(path: Path, state: dict[str, torch.Tensor], *, neutral_norm: int = 1) -> None:
+    """The paper's way: torch.save({'opt': cfg, 'model': state_dict, 'optimizer': optimizer.state_dict()}),
+    with a real AdamW state (one step on the classifier's parameters)."""
+    params = [torch.nn.Parameter(state["classifier.weight"].clone()),
+              torch.nn.Parameter(state["classifier.bias"].clone())]
+    opt = torch.optim.AdamW(params, lr=4e-7, weight_decay=0.05)
+    sum(p.sum() for p in params).backward()
+    opt.step()
+    torch.save({"opt": paper_config(neutral_norm), "model": state, "optimizer": opt.state_dict()}, path)
 
 
 def read_reference_tsv(path: Path = REFERENCE_TSV) -> dict[str, tuple[int, ...]]:

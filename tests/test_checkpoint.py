@@ -104,14 +104,28 @@ def test_save_refuses_non_plain_extra(loaded_ref, tmp_path: Path):
     assert not (tmp_path / "x.pt").exists()
 
 
-def test_pickled_reference_needs_the_opt_in(ref_files, caplog):
+def test_training_file_with_foreign_objects_loads_without_opt_in(ref_files, caplog):
+    """Foreign classes under opt/optimizer become inert stand-ins: no --trust-pickle needed."""
+    with caplog.at_level(logging.INFO, logger="ugotme.export.checkpoint"):
+        lc = load_checkpoint(ref_files["pickled"], text_encoder_dir=ref_files["text_dir"])
+    assert lc.fmt == "reference" and lc.form == "training file"
+    assert lc.info["other_top_level_keys"] == ["opt", "optimizer"]
+    assert any("reference_checkpoint.OptStandIn" in r.getMessage() for r in caplog.records)
+    assert lc.options == {}  # not an omegaconf config: no plain values to read
+    model_state = lc.model.state_dict()
+    assert all(torch.equal(model_state[k], v) for k, v in ref_files["state"].items() if k in model_state)
+
+
+def test_foreign_objects_outside_opt_need_the_opt_in(ref_files, tmp_path: Path, caplog):
+    path = tmp_path / "extra_object.pt"
+    torch.save({"model": ref_files["state"], "run": OptStandIn()}, path)
     with pytest.raises(CheckpointError, match="--trust-pickle") as err:
-        load_checkpoint(ref_files["pickled"], text_encoder_dir=ref_files["text_dir"])
-    assert "allow_pickle=True" in str(err.value)
+        load_checkpoint(path, text_encoder_dir=ref_files["text_dir"])
+    assert "reference_checkpoint.OptStandIn (at run)" in str(err.value)
     with caplog.at_level(logging.WARNING, logger="ugotme.export.checkpoint"):
-        lc = load_checkpoint(ref_files["pickled"], text_encoder_dir=ref_files["text_dir"], allow_pickle=True)
+        lc = load_checkpoint(path, text_encoder_dir=ref_files["text_dir"], allow_pickle=True)
     assert any("unpickling" in r.message for r in caplog.records)
-    assert lc.fmt == "reference" and "opt" in lc.info["other_top_level_keys"]
+    assert lc.fmt == "reference" and "run" in lc.info["other_top_level_keys"]
 
 
 def _edited(ref_files, tmp_path: Path, name: str, edit) -> Path:
@@ -165,10 +179,10 @@ def test_text_encoder_folder_must_match(ref_files, tmp_path: Path):
     cfg.num_hidden_layers = 3
     cfg.vocab_size = 1200
     cfg.save_pretrained(deeper)
-    with pytest.raises(CheckpointError, match="text encoder folder .* may not match") as err:
+    with pytest.raises(CheckpointError, match=f"text encoder folder {deeper} does not match") as err:
         load_checkpoint(ref_files["plain"], text_encoder_dir=deeper)
-    assert "context_encoder.encoder.layer.2." in str(err.value)
-    assert "word_embeddings.weight (1000, 64) != model (1200, 64)" in str(err.value)
+    assert "3 layers in the folder, 2 in the checkpoint" in str(err.value)
+    assert "a vocabulary of 1200 tokens in the folder, 1000 in the checkpoint" in str(err.value)
 
 
 def test_missing_and_corrupt_files(ref_files, tmp_path: Path):

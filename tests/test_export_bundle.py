@@ -3,7 +3,6 @@ checkpoint exported in exact mode and checked against the torch reference forwar
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -107,17 +106,13 @@ def test_missing_and_corrupt_checkpoints_are_errors(tmp_path):
 def reference_ckpt(tmp_path_factory):
     """A reference-format checkpoint (small RoBERTa text encoder) and its text-encoder folder with a
     tokenizer that fits its 1000-entry vocabulary (a MELD BPE of 900 tokens)."""
-    from reference_checkpoint import make_reference_checkpoint
-
-    from ugotme.export.tokenizer_export import train_meld_bpe
+    from reference_checkpoint import add_fitting_tokenizer, make_reference_checkpoint
 
     root = tmp_path_factory.mktemp("refckpt")
     text_dir = root / "text"
     ckpt = root / "vl2e_reference.pt"
     make_reference_checkpoint(ckpt, text_dir)
-    rec = train_meld_bpe(_meld(), text_dir, vocab_size=900)
-    assert rec.vocab_size <= 1000 and rec.pad_id == 1
-    (text_dir / "tokenizer_config.json").write_text(json.dumps({"tokenizer_class": "RobertaTokenizer"}))
+    add_fitting_tokenizer(text_dir, _meld())
     return ckpt, text_dir
 
 
@@ -140,14 +135,14 @@ def test_tokenizer_that_does_not_fit_the_encoder_is_an_error():
         bw._check_tokenizer_matches(rec, cfg)
 
 
-def test_pickled_reference_checkpoint_needs_trust_pickle(tmp_path):
-    from reference_checkpoint import make_reference_checkpoint
-
-    ckpt = tmp_path / "pickled.pt"
-    make_reference_checkpoint(ckpt, tmp_path / "text", pickled=True)
-    with pytest.raises(CheckpointError, match="--trust-pickle"):
+def test_reference_checkpoint_without_opt_needs_the_neutral_norm_flag(reference_ckpt, tmp_path):
+    ckpt, text_dir = reference_ckpt  # {'model': state_dict}: nothing says how its faces were made
+    with pytest.raises(bw.BundleError, match="--neutral-norm on"):
         bw.build_bundle(bw.ExportOptions(out=tmp_path / "b", checkpoint=ckpt, fmt="reference",
-                                         text_encoder_dir=tmp_path / "text"))
+                                         text_encoder_dir=text_dir))
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(bw.BundleError, match="reference-format checkpoints only"):
+        bw.ExportOptions(out=tmp_path / "b", default=True, neutral_norm=True)
 
 
 @pytest.mark.slow
@@ -158,7 +153,7 @@ def test_reference_checkpoint_exports_in_exact_mode_matching_the_torch_reference
     ckpt, text_dir = reference_ckpt
     out = tmp_path / "ref-bundle"
     m = bw.build_bundle(bw.ExportOptions(out=out, checkpoint=ckpt, fmt="reference", text_encoder_dir=text_dir,
-                                         meld_dir=_meld()))
+                                         meld_dir=_meld(), neutral_norm=True))
     assert (m.fusion.variant, m.fusion.padding, m.fusion.text_tokens, m.fusion.max_frames) == \
         ("reference", "exact", 256, 100)
     assert m.untrained_components == []
@@ -225,12 +220,15 @@ def test_cli_flags_parse_into_options(tmp_path):
     args = build_parser().parse_args([
         "export", "--checkpoint", "c.pt", "--format", "reference", "--text-encoder", "dir", "--trust-pickle",
         "--variant", "reference", "--padding", "dynamic", "--int8", "--out", str(tmp_path / "o"),
-        "--overwrite", "--name", "n", "--version", "2", "--face-encoder-weights", "f.pt", "--meld-dir", "m"])
+        "--overwrite", "--name", "n", "--version", "2", "--face-encoder-weights", "f.pt", "--meld-dir", "m",
+        "--neutral-norm", "off"])
     o = options_from_args(args)
     assert (o.checkpoint, o.fmt, o.text_encoder_dir, o.trust_pickle, o.variant, o.padding, o.int8,
-            o.overwrite, o.name, o.version, o.face_encoder_weights, o.meld_dir) == (
+            o.overwrite, o.name, o.version, o.face_encoder_weights, o.meld_dir, o.neutral_norm) == (
         Path("c.pt"), "reference", Path("dir"), True, "reference", "dynamic", True, True, "n", "2",
-        Path("f.pt"), Path("m"))
+        Path("f.pt"), Path("m"), False)
+    assert options_from_args(build_parser().parse_args(["export", "--checkpoint", "c.pt", "--out", "o"])
+                             ).neutral_norm is None
     with pytest.raises(SystemExit):
         build_parser().parse_args(["export", "--default", "--paper-size", "--out", "x"])
 

@@ -155,3 +155,22 @@ def test_real_face_from_detector_box():
     want = _by_hand_rgb(cv2.resize(rgb[62:172, 180:268], (S, S), interpolation=cv2.INTER_AREA))
     np.testing.assert_allclose(face, want, atol=1e-6)
     assert -1.0 <= face.min() < -0.5 and 0.5 < face.max() < 1.0  # a real face spans the range
+
+
+def test_every_manifest_interpolation_has_a_filter():
+    from ugotme.runtime.face_preprocess import INTERPOLATIONS
+    from ugotme.runtime.manifest import INTERPOLATION_NAMES
+
+    assert tuple(INTERPOLATIONS) == INTERPOLATION_NAMES
+
+
+def test_uint8_wrap_delta_by_hand():
+    cfg = dataclasses.replace(CFG, neutral_normalisation="uint8_wrap_delta_first_face", pixel_scale=1 / 127.5)
+    pre, norm = FacePreprocessor(cfg), NeutralNormaliser(cfg)
+    a, b = _frame(S, S, 1), _frame(S, S, 2)
+    faces = np.stack([pre.preprocess(x, (0, 0, S, S), "RGB") for x in (a, b)])
+    got = norm.apply(faces)
+    want = ((b.astype(np.int64) - a) % 256 - 127.5) / 127.5  # numpy uint8 b - a wraps the same way
+    np.testing.assert_allclose(got[1], want.transpose(2, 0, 1), atol=1e-6)
+    np.testing.assert_array_equal(got[1], ((b - a).astype(np.float32).transpose(2, 0, 1) - 127.5) * np.float32(1 / 127.5))
+    assert np.all(got[0] == -1.0)

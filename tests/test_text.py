@@ -178,3 +178,46 @@ def test_tokenizer_checks_config(cfg):
         Tokenizer.from_file(minilm_tokenizer_file(), dataclasses.replace(cfg, bos_id=0))
     with pytest.raises(ManifestError, match="missing"):
         Tokenizer.from_file(Path("/nonexistent/tokenizer.json"), cfg)
+
+
+def paper_normalise(text: str) -> str:
+    """The paper's data code (VisionLanguageEmotion load_meld_turn), literally."""
+    return text.replace('\u2019', '\'').replace("\"", '')
+
+
+@pytest.fixture(scope="module")
+def reference_text_cfg(cfg):
+    from ugotme.export.reference_preprocess import REFERENCE_TEXT_REPLACEMENTS  # torch-free module
+
+    return dataclasses.replace(cfg, text_replacements=list(REFERENCE_TEXT_REPLACEMENTS))
+
+
+def test_reference_text_normalisation_matches_the_paper_on_meld(tok, cfg, reference_text_cfg, meld_dialogues):
+    """Reference bundles' replacements reproduce the paper's prompts on every MELD dev utterance; the
+    raw text (our bundles) gives other ids wherever a curly apostrophe or a double quote occurs."""
+    template = reference_text_cfg.training_prompt
+    checked = differ = 0
+    for dialogue in meld_dialogues:
+        normalised = [Turn(paper_normalise(t.text), t.speaker) for t in dialogue]
+        for idx in range(len(dialogue)):
+            ids = build_input_ids(tok, dialogue[:idx], dialogue[idx], template, reference_text_cfg)
+            assert ids.tolist() == reference_ids(tok, normalised, idx, 256, training=True)
+            raw = build_input_ids(tok, dialogue[:idx], dialogue[idx], template, cfg)
+            differ += raw.tolist() != ids.tolist()
+            checked += 1
+    assert checked > 1000 and differ > 300  # most 8-turn contexts hold a ’ somewhere
+
+
+def test_reference_text_normalisation_on_real_rows(tok, cfg, reference_text_cfg, meld_dialogues):
+    y_know = meld_dialogues[6][1]  # dev dialogue 6, utterance 1: "Y’know, Monica and Chandler ..."
+    assert y_know.text.startswith("Y\u2019know")
+    quoted = next(t for d in meld_dialogues for t in d if t.text.startswith('"Wanted.'))
+    for turn in (y_know, quoted):
+        got = build_input_ids(tok, [], turn, cfg.deployment_prompt, reference_text_cfg)
+        want = build_input_ids(tok, [], Turn(paper_normalise(turn.text)), cfg.deployment_prompt, cfg)
+        assert got.tolist() == want.tolist()
+        assert got.tolist() != build_input_ids(tok, [], turn, cfg.deployment_prompt, cfg).tolist()
+    # the context is normalised too: utterance 4's prompt holds utterance 1
+    ctx = meld_dialogues[6][:4]
+    got = tok.decode(build_input_ids(tok, ctx, meld_dialogues[6][4], cfg.deployment_prompt, reference_text_cfg))
+    assert "y ' know" in got and "\u2019" not in got
