@@ -31,7 +31,8 @@ from ..runtime.ring_buffer import FrameRing
 from ..runtime.sessions import SessionOptions, make_session
 from ..runtime.text import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch
 from ..runtime.text_encoder import TextEncoder
-from ..runtime.vision import VisionCache
+from ..runtime.frame_store import FrameStore
+from ..runtime.speculation import Speculation
 from .dialogue import DialogueText, tokens_of_length
 from .frames import SIZES, jpeg_frames
 from .report import Row, latency_row
@@ -193,7 +194,7 @@ class OrtStages:
 
     def vision_per_frame_rows(self, inputs: StageInputs, batch: int = 8) -> Iterator[Row]:
         """The vision worker's work per 1280x720 frame, run by the worker's own code
-        (``VisionCache.process`` + ``flush_speculative`` over a frame ring) on ONE thread:
+        (``Speculation.process`` + ``flush`` over a frame ring) on ONE thread:
         decode, cascade at ``detect_max_side`` 640 (auto precision), speaker track, crop, neutral
         delta, face encoder (auto precision) in batches of ``batch``; once with every frame
         detected whole, once with the engine's focus detection (``focus_every``). 25 FPS needs
@@ -207,8 +208,9 @@ class OrtStages:
         every = EngineOptions().focus_every
         for focus in (0, every):
             ring = FrameRing(capacity=4 * batch)
-            cache = VisionCache(ring, det, FacePreprocessor(m.face), enc, TrackOptions.from_config(m.face),
-                                NeutralNormaliser(m.face), focus_every=focus)
+            store = FrameStore(ring, det, FacePreprocessor(m.face), enc, TrackOptions.from_config(m.face),
+                               NeutralNormaliser(m.face))
+            spec = Speculation(store, focus_every=focus)
             state = {"i": 0}
 
             def group() -> None:
@@ -217,15 +219,14 @@ class OrtStages:
                     state["i"] += 1
                     ring.push(frames[i % len(frames)], i / 25.0, i)
                     refs, _ = ring.refs_since(i)
-                    status, pick = cache.process(refs[0], speculative=True)
-                    if pick is None:
+                    if spec.process(refs[0]).pick is None:
                         raise RuntimeError("no speaker face in a benchmark frame")
-                cache.flush_speculative()
+                spec.flush()
 
             plan = self.options.plan
             samples = time_calls(group, TimingPlan(plan.warmup, max(plan.min_runs, plan.runs // 4),
                                                    plan.min_runs, plan.max_seconds))
-            focused = cache.counters.frames_focused / max(1, state["i"])
+            focused = store.counters.frames_focused / max(1, state["i"])
             how = (f"focus: speaker region, whole frame every {focus}th ({focused:.0%} focused)" if focus
                    else "every frame detected whole")
             yield latency_row(f"vision worker per frame, {'focus' if focus else 'whole frames'} (1 thread)",

@@ -99,7 +99,7 @@ def run_infer(opts: InferOptions, out: Optional[TextIO] = None) -> int:
                 result = engine.on_turn(item["text"], item.get("start"), end, speaker=item.get("speaker"),
                                         from_robot=bool(item.get("from_robot", False)),
                                         duration=item.get("duration"), person_id=item.get("person_id"))
-                record: dict[str, Any] = dataclasses.asdict(result)
+                record: dict[str, Any] = result.as_record()
             except UGotMeError as exc:
                 record = {"line": n, "error": str(exc)}
             out.write(json.dumps(record) + "\n")

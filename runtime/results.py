@@ -1,10 +1,13 @@
-"""Result records the runtime hands out (Engine, detector). Plain dataclasses: the server turns
-them into wire messages with ``dataclasses.asdict``."""
+"""Result records the runtime hands out (Engine, detector): plain dataclasses; a TurnResult's
+notes are codes (``notes.Note``), rendered as text by ``TurnResult.as_record``."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Any, Optional
+
+from .notes import Note
 
 
 @dataclass
@@ -55,5 +58,12 @@ class TurnResult:
     bundle_version: str
     untrained_components: list[str]
     timings: StageTimings = field(default_factory=StageTimings)
-    notes: list[str] = field(default_factory=list)  # documented fallbacks taken, in words
+    notes: list[Note] = field(default_factory=list)  # fallbacks taken: codes (str(note): the words)
     frames_failed: int = 0  # window frames unusable: corrupt JPEG, overwritten before processing
+
+    def as_record(self) -> dict[str, Any]:
+        """Plain data (JSON-ready): the notes as text, their codes beside them in ``note_codes``."""
+        record = dataclasses.asdict(self)
+        record["notes"] = [str(n) for n in self.notes]
+        record["note_codes"] = [n.code.value for n in self.notes]
+        return record

@@ -91,6 +91,11 @@ class FrameRing:
         self.refused = 0  # oversized / empty / bad timestamp / bad raw size
         self.out_of_order = 0  # pushes whose timestamp is older than the newest seen
 
+    @property
+    def received(self) -> int:
+        """Frames offered to push, stored or refused."""
+        return self.pushed + self.refused
+
     # --- writer --------------------------------------------------------------------------
     def push(self, data: Buffer, timestamp: float, seq: int, fmt: str = "jpeg",
              width: Optional[int] = None, height: Optional[int] = None) -> int:

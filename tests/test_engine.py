@@ -15,6 +15,7 @@ pytest.importorskip("onnx")  # the stub bundle is written with onnx (not torch)
 
 from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
 from ugotme.runtime.engine import Engine, EngineOptions, NeutralFaceError  # noqa: E402
+from ugotme.runtime.notes import Note, NoteCode  # noqa: E402
 from ugotme.runtime.errors import FrameDecodeError, TurnError  # noqa: E402
 from ugotme.runtime.manifest import LABELS  # noqa: E402
 from ugotme.runtime.policy import DEFAULT_EXPRESSIONS  # noqa: E402
@@ -82,7 +83,7 @@ def test_turn_without_frames_is_answered_from_text(stub_bundle):
         r = eng.on_turn("I got the job!", 0.0, 1.5, speaker="Ross")
         check_answer(r, text_only=True)
         assert r.face_frames == 0 and r.frames_in_window == 0 and not r.from_robot
-        assert any("no frames" in n for n in r.notes)
+        assert [n.code for n in r.notes] == [NoteCode.NO_FRAMES]
         r2 = eng.on_turn("Really?", None, 3.0, duration=1.0)
         assert r2.turn_id == r.turn_id + 1
         assert eng.stats().turns == 2
@@ -92,7 +93,7 @@ def test_robot_turns_join_the_context_and_reset_forgets(stub_bundle):
     with Engine.from_bundle(stub_bundle, opts()) as eng, Engine.from_bundle(stub_bundle, opts()) as fresh:
         robot = eng.on_turn("I am so sorry to hear that.", 0.0, 1.0, from_robot=True)
         assert robot.emotion is None and robot.expression is None and robot.probabilities == {}
-        assert robot.from_robot and robot.notes
+        assert robot.from_robot and [n.code for n in robot.notes] == [NoteCode.ROBOT_TURN]
         after_robot = eng.on_turn("thanks", 1.0, 2.0)
         alone = fresh.on_turn("thanks", 1.0, 2.0)
         assert after_robot.probabilities != alone.probabilities  # the robot's words are in the context
@@ -136,7 +137,7 @@ def test_bad_frames_are_counted_and_nothing_buffered_is_lost(stub_bundle, blank_
         assert s.frames_received == 9 and s.frames_refused == 3
         assert s.decode_errors == 2 and s.frames_decoded == 4
         assert r.frames_in_window == 6 and not r.used_faces
-        assert any("no speaker face" in n for n in r.notes)
+        assert NoteCode.NO_SPEAKER_FACE in [n.code for n in r.notes]
 
 
 def test_faces_are_used_and_selected_by_timestamp(face_bundle, face_jpegs, blank_jpeg):
@@ -165,7 +166,7 @@ def test_untrained_face_encoder_faces_found_but_not_fused(face_bundle, face_jpeg
             answers[mode] = eng.on_turn("look at me", 0.0, 0.5)
     auto, never, always = answers["auto"], answers["never"], answers["always"]
     assert not auto.used_faces and auto.face_frames == 0
-    assert any("not used" in n and "untrained" in n for n in auto.notes)
+    assert any(n.code is NoteCode.FACES_NOT_USED and n.values["encoder"] == "untrained" for n in auto.notes)
     assert auto.probabilities == pytest.approx(never.probabilities, abs=1e-6)
     assert always.used_faces and always.face_frames == len(face_jpegs)
     assert always.probabilities != pytest.approx(auto.probabilities, abs=1e-6)
@@ -226,7 +227,7 @@ def test_registered_neutral_face(face_bundle, face_jpegs, blank_jpeg):
         known = eng.on_turn("hi", 0.0, 1.0, person_id="amy")
         unknown = eng.on_turn("hi", 0.0, 1.0, person_id="bob")
         assert known.used_faces and known.probabilities != plain.probabilities
-        assert any("bob" in n for n in unknown.notes)
+        assert Note(NoteCode.NO_NEUTRAL_FOR_PERSON, {"person_id": "bob"}) in unknown.notes
 
 
 def test_frames_and_turns_from_two_threads(face_bundle, face_jpegs):
@@ -333,6 +334,6 @@ def test_segment_neutral_anchor_reuses_streamed_encodings(face_bundle, face_jpeg
     window, segment = stats["window"][0], stats["segment"][0]
     assert window.faces_encoded_tail == 6 and window.faces_reused == 0
     assert segment.faces_encoded_tail == 0 and segment.faces_reused == 6
-    assert any("segment" in n for n in stats["segment"][1].notes)
+    assert NoteCode.SEGMENT_NEUTRAL in [n.code for n in stats["segment"][1].notes]
     with pytest.raises(ValueError):
         EngineOptions(neutral_anchor="first")

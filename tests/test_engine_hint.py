@@ -11,6 +11,7 @@ pytest.importorskip("onnx")  # the stub bundle is written with onnx (not torch)
 from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
 from test_engine import FPS, blank_jpeg, face_jpegs, jpeg, opts  # noqa: E402,F401 (fixtures)
 from ugotme.runtime.engine import Engine, EngineClosedError, EngineOptions  # noqa: E402
+from ugotme.runtime.notes import NoteCode  # noqa: E402
 from ugotme.runtime.errors import TurnError, UGotMeError  # noqa: E402
 from vision_scenes import MTCNN_ROLES, mtcnn_dir, speaker_scene  # noqa: E402,F401 (fixture)
 
@@ -138,7 +139,7 @@ def test_tail_max_faces_bounds_the_re_encoding(face_bundle, face_jpegs):
     assert r.used_faces and r.face_frames == 3 and r.frames_skipped == SPEAK - 3
     assert r.face_frames + r.frames_skipped + r.frames_failed == r.frames_in_window == SPEAK
     assert s.faces_encoded_tail == 3
-    assert any("tail_max_faces" in n for n in r.notes)
+    assert NoteCode.TAIL_FACES_LIMITED in [n.code for n in r.notes]
     with pytest.raises(ValueError):
         EngineOptions(tail_max_faces=0)
 
@@ -150,7 +151,7 @@ def test_tail_max_faces_leaves_a_hinted_turn_whole(face_bundle, face_jpegs):
         push_listen_then_speak(eng, face_jpegs, "start")
         r = eng.on_turn("It was great!", START, END)
     assert_same(r, reference)
-    assert r.face_frames == SPEAK and not any("tail_max_faces" in n for n in r.notes)
+    assert r.face_frames == SPEAK and NoteCode.TAIL_FACES_LIMITED not in [n.code for n in r.notes]
 
 
 def test_decode_failures_are_not_counted_as_skipped(face_bundle, face_jpegs, blank_jpeg):

@@ -15,9 +15,10 @@ from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
 from test_engine import FPS, jpeg, opts  # noqa: E402
 from ugotme.runtime import boxes as bx  # noqa: E402
 from ugotme.runtime.engine import Engine, EngineOptions  # noqa: E402
+from ugotme.runtime.notes import NoteCode  # noqa: E402
 from ugotme.runtime.manifest import DetectorConfig, FacePreprocess  # noqa: E402
 from ugotme.runtime.mtcnn import FaceDetector  # noqa: E402
-from ugotme.runtime.vision import focus_region  # noqa: E402
+from ugotme.runtime.speculation import focus_region  # noqa: E402
 from vision_scenes import MTCNN_ROLES, mtcnn_dir, mtcnn_sessions, speaker_scene  # noqa: E402,F401 (fixture)
 
 
@@ -123,7 +124,7 @@ def test_a_follow_on_turn_reuses_the_streamed_encodings(face_bundle, moving_jpeg
     ref, _ = dialogue(worker=False)
     assert s.follow_on_turns == 1 and s.hints_used == 0
     assert s.faces_encoded_tail == 0 and s.faces_reused == 12 == r.face_frames == s.faces_encoded_stream
-    assert any("previous turn end" in n for n in r.notes)
+    assert NoteCode.START_MOVED_TO_PREVIOUS_END in [n.code for n in r.notes]
     for lab, p in ref.probabilities.items():
         assert r.probabilities[lab] == pytest.approx(p, abs=1e-5)
 
@@ -144,7 +145,7 @@ def test_faces_not_fused_are_counted_but_never_encoded(face_bundle, moving_jpegs
         s = eng.stats()
     assert not r.used_faces and r.face_frames == 0
     assert s.faces_encoded_stream == s.faces_reused == s.faces_encoded_tail == 0 and s.faces_found == 12
-    assert any(n.startswith("12 speaker faces found but not used") for n in r.notes)
+    assert any(n.code is NoteCode.FACES_NOT_USED and n.values["faces"] == 12 for n in r.notes)
 
 
 def test_the_worker_encodes_no_more_faces_than_first_selection_uses(face_bundle, moving_jpegs):

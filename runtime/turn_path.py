@@ -1,0 +1,115 @@
+"""The turn path: dialogue context + prompt -> tokenizer -> text encoder -> fusion -> policy.
+
+``TurnPath`` owns the turn's models and the dialogue context; each step returns a value with its
+time, and ``answer`` builds the one ``TurnResult`` of a human turn by keyword.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from .bundle import Bundle
+from .fusion import Fusion, pad_faces, softmax
+from .manifest import LABELS, ROLE_FUSION, ROLE_TEXT, Manifest
+from .notes import Note
+from .policy import ExpressionPolicy
+from .results import StageTimings, TurnResult
+from .text import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch
+from .text_encoder import TextEncoder
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TurnPath", "TextStates", "Answer"]
+
+
+@dataclass(frozen=True)
+class TextStates:
+    """The text encoder's output for one prompt: states (1, T, H) float32, mask (1, T) int64."""
+
+    states: np.ndarray
+    mask: np.ndarray
+    tokenize_ms: float
+    encode_ms: float
+
+
+@dataclass(frozen=True)
+class Answer:
+    """The fusion's and the policy's answer: probabilities (7,) in LABELS order."""
+
+    probabilities: np.ndarray
+    emotion: str
+    expression: str
+    fusion_ms: float
+    policy_ms: float
+
+
+class TurnPath:
+    """The text side, the fusion and the policy of one bundle, and the dialogue context."""
+
+    def __init__(self, bundle: Bundle, *, context_turns: Optional[int], prompt: str, max_frames: int,
+                 policy: ExpressionPolicy) -> None:
+        m = bundle.manifest
+        self.manifest = m
+        self.bundle_version = bundle.version
+        self.tokenizer = Tokenizer.from_bundle(bundle.path, m.text)
+        self.text = TextEncoder(bundle.sessions[ROLE_TEXT], m.graphs[ROLE_TEXT])
+        self.fusion = Fusion(bundle.sessions[ROLE_FUSION], m.graphs[ROLE_FUSION], m.fusion)
+        turns = context_turns if context_turns is not None else m.text.context_turns
+        self.text_cfg = dataclasses.replace(m.text, context_turns=turns)
+        self.template = m.text.training_prompt if prompt == "training" else m.text.deployment_prompt
+        self.context = DialogueContext(turns)
+        self.policy = policy
+        self.max_frames = max_frames
+        self.text_tokens = min(m.text.max_tokens, m.fusion.text_tokens)
+
+    def warm_up(self, face_embeddings: np.ndarray) -> None:
+        """Run the text encoder and fusion once at their largest shapes (arenas sized now)."""
+        m = self.manifest
+        ids = np.full((1, self.text_tokens), m.text.pad_id, np.int64)
+        ids[0, 0], ids[0, -1] = m.text.bos_id, m.text.eos_id
+        mask = np.ones_like(ids)
+        states = self.text.encode(ids, mask)
+        face_emb, face_mask = pad_faces(face_embeddings, m.fusion)
+        self.fusion.logits(states, mask, face_emb, face_mask)
+
+    def text_states(self, turn: Turn) -> TextStates:
+        """Tokenise ``turn`` with the context and run the text encoder."""
+        m: Manifest = self.manifest
+        t = time.perf_counter()
+        ids = build_input_ids(self.tokenizer, self.context.turns, turn, self.template,
+                              self.text_cfg)[-self.text_tokens:]
+        pad_to = self.text_tokens if m.fusion.padding == "exact" else None
+        ids2, mask2 = pad_batch([ids], pad_to, m.text.pad_id)
+        t1 = time.perf_counter()
+        states = self.text.encode(ids2, mask2)
+        return TextStates(states, mask2, (t1 - t) * 1e3, (time.perf_counter() - t1) * 1e3)
+
+    def answer(self, text: TextStates, face_embeddings: np.ndarray) -> Answer:
+        """Fusion + softmax, then the expression for the most probable emotion."""
+        t = time.perf_counter()
+        face_emb, face_mask = pad_faces(face_embeddings, self.manifest.fusion)
+        logits = self.fusion.logits(text.states, text.mask, face_emb, face_mask)
+        probs = softmax(logits)[0]
+        t1 = time.perf_counter()
+        emotion = LABELS[int(np.argmax(probs))]
+        expression = self.policy.choose(emotion)
+        return Answer(probs, emotion, expression, (t1 - t) * 1e3, (time.perf_counter() - t1) * 1e3)
+
+    def result(self, turn_id: int, *, from_robot: bool, notes: list[Note], timings: StageTimings,
+               answer: Optional[Answer] = None, face_frames: int = 0, frames_in_window: int = 0,
+               frames_skipped: int = 0, frames_failed: int = 0) -> TurnResult:
+        """The TurnResult of a turn (robot turns: no answer)."""
+        return TurnResult(
+            turn_id=turn_id, emotion=answer.emotion if answer else None,
+            probabilities={lab: float(p) for lab, p in zip(LABELS, answer.probabilities)} if answer else {},
+            expression=answer.expression if answer else None, used_faces=face_frames > 0,
+            face_frames=face_frames, frames_in_window=frames_in_window, frames_skipped=frames_skipped,
+            from_robot=from_robot, bundle_version=self.bundle_version,
+            untrained_components=list(self.manifest.untrained_components), timings=timings, notes=notes,
+            frames_failed=frames_failed)

@@ -1,0 +1,180 @@
+"""The vision worker thread: new frames through the speculation as they arrive, yielding to turns.
+
+It owns the pause protocol. A turn (or a neutral-face registration) enters ``paused()``: the
+worker is told to stop at once and finishes at most the frame in flight; ``pause.wait()`` takes
+the vision lock (returning the ms waited) for the stages that touch the frame store; leaving the
+block lets the worker go on. Under load (more than ``stride_backlog`` frames waiting) the worker
+strides: stride = backlog // stride_backlog + 1, the next stride - 1 frames are marked strided
+(counted, never used) and the one after them is processed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterator, Optional
+
+import numpy as np
+
+from .frame_store import FrameStore
+from .ring_buffer import FrameRing
+from .speculation import Speculation
+from .utterance_hint import HintBoard
+
+log = logging.getLogger(__name__)
+
+__all__ = ["VisionWorker", "WorkerOptions", "Pause"]
+
+NeutralLookup = Callable[[str], Optional[np.ndarray]]
+
+
+@dataclass(frozen=True)
+class WorkerOptions:
+    """How the worker keeps up: striding (``stride`` "auto") and its encoding batch."""
+
+    stride: str = "auto"
+    stride_backlog: int = 8
+    encode_batch: int = 4
+
+
+class Pause:
+    """A turn's hold on the worker (see the module docstring); ``wait`` takes the vision lock once."""
+
+    def __init__(self, lock: threading.Lock) -> None:
+        self._lock = lock
+        self.held = False
+
+    def wait(self) -> float:
+        """Take the vision lock (the worker has finished its frame); returns the ms waited."""
+        t0 = time.perf_counter()
+        if not self.held:
+            self._lock.acquire()
+            self.held = True
+        return (time.perf_counter() - t0) * 1e3
+
+
+class VisionWorker:
+    """The worker thread over one ring, frame store and speculation (``start()`` runs it)."""
+
+    def __init__(self, ring: FrameRing, store: FrameStore, speculation: Speculation, hints: HintBoard,
+                 neutral_of: NeutralLookup, options: WorkerOptions = WorkerOptions()) -> None:
+        self.ring = ring
+        self.store = store
+        self.speculation = speculation
+        self.hints = hints
+        self._neutral_of = neutral_of
+        self.options = options
+        self._lock = threading.Lock()  # held by whoever uses the store / speculation / detector
+        self._no_turn = threading.Event()  # cleared while a turn (or registration) needs the cores
+        self._no_turn.set()
+        self._stream_reset = threading.Event()  # a turn ended: restart the speculation
+        self._stop = threading.Event()
+        self._next = 0  # next ring index to process
+        self._thread: Optional[threading.Thread] = None
+
+    # --- the pause protocol ---------------------------------------------------------------
+    @contextlib.contextmanager
+    def paused(self) -> Iterator[Pause]:
+        """Hold the worker for the block: it stops at its next check; ``wait()`` takes the lock."""
+        self._no_turn.clear()
+        pause = Pause(self._lock)
+        try:
+            yield pause
+        finally:
+            if pause.held:
+                self._lock.release()
+            self._no_turn.set()
+
+    def end_stream(self, end: float) -> None:
+        """(Paused, lock held.) A human turn ending at ``end`` was answered: restart the speculation
+        and post the implicit hint for a follow-on utterance."""
+        self._stream_reset.clear()
+        self.speculation.reset()
+        self.hints.end_turn(end)
+
+    def request_stream_reset(self) -> None:
+        """Restart the speculation before the next frame (robot turns, dialogue resets): no waiting."""
+        self._stream_reset.set()
+
+    # --- the thread ------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._loop, name="ugotme-vision", daemon=True)
+        self._thread.start()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        self.ring.wake()
+        if self._thread is not None:
+            self._thread.join(timeout=timeout)
+
+    def wait_idle(self, timeout: float = 10.0) -> bool:
+        """Block until every frame pushed so far was processed (tests, offline runs)."""
+        deadline = time.monotonic() + timeout
+        while self.running:
+            if self._next >= self.ring.next_index and not self.speculation.pending and not self.hints.unapplied:
+                return True
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def _loop(self) -> None:
+        """Process new frames one at a time, re-reading the backlog after each so the stride adapts."""
+        while not self._stop.is_set():
+            if not self._no_turn.is_set():
+                self._no_turn.wait(0.1)
+                continue
+            refs, lost = self.ring.refs_since(self._next)
+            with self._lock:
+                if self._stream_reset.is_set():
+                    self._stream_reset.clear()
+                    self.speculation.reset()
+                    self.hints.mark_unapplied()  # a pending hint for the next utterance survives
+                hint = self.hints.take_unapplied()
+                if hint is not None:
+                    neutral = self._neutral_of(hint.person_id) if hint.person_id is not None else None
+                    self._safe(self.speculation.begin_segment, hint.start, neutral, hint.person_id)
+                if lost:
+                    self.store.counters.frames_dropped += lost
+                if not self._no_turn.is_set():
+                    continue
+                if self._step(refs):
+                    continue
+            self.ring.wait_for_push(self._next, timeout=0.1)
+
+    def _step(self, refs: list) -> bool:
+        """(Lock held.) One unit of work: a frame, or a batch of queued crops. False: idle."""
+        opt = self.options
+        todo = [r for r in refs if not self.store.has(r)]  # the turn's tail may have done some
+        if refs and not todo:
+            self._next = refs[-1].index + 1
+        if not todo:
+            if self.speculation.pending:
+                self._safe(self.speculation.flush)
+                return True
+            return False
+        stride = 1
+        if opt.stride == "auto" and len(todo) > opt.stride_backlog:
+            stride = len(todo) // opt.stride_backlog + 1
+        for ref in todo[:stride - 1]:
+            self.store.mark_strided(ref)
+        ref = todo[stride - 1]
+        self._safe(self.speculation.process, ref)
+        self._next = ref.index + 1
+        if self.speculation.pending >= opt.encode_batch:
+            self._safe(self.speculation.flush, opt.encode_batch)
+        return True
+
+    @staticmethod
+    def _safe(fn: Callable, *args: object) -> None:
+        try:
+            fn(*args)
+        except Exception:  # noqa: BLE001 - one bad frame must not stop the worker
+            log.exception("vision worker: %s failed", getattr(fn, "__name__", fn))
