@@ -31,23 +31,21 @@ invalid turn raises TurnError (counted) and changes nothing.
 from __future__ import annotations
 
 import logging
-import math
-import numbers
 import threading
 import time
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Optional, Union
 
 import numpy as np
 
-from .active_speaker import TrackOptions, choose_active
+from .active_speaker import TrackOptions
 from .bundle import Bundle, open_bundle
 from .engine_options import EngineOptions, faces_fused
+from .engine_stats import EngineStats, TurnTally
 from .errors import TurnError, UGotMeError
 from .face_encoder import FaceEncoder
 from .face_preprocess import FacePreprocessor, NeutralNormaliser
-from .frame_store import FrameStore, VisionCounters
+from .frame_store import FrameStore, NeutralFaceError
 from .jpeg import decode_frame
 from .manifest import ROLE_FACE, Manifest
 from .mtcnn import DetectorOptions, FaceDetector
@@ -57,8 +55,9 @@ from .results import StageTimings, TurnResult
 from .ring_buffer import FrameRing
 from .speculation import Speculation
 from .text import Turn
-from .turn_faces import TurnFaceRequest, TurnFaces, turn_faces
+from .turn_faces import TurnFaceRequest, face_notes, turn_faces
 from .turn_path import TurnPath
+from .turn_window import finite_seconds, turn_window
 from .utterance_hint import HintBoard, HintMatch, UtteranceHint
 from .vision_worker import VisionWorker, WorkerOptions
 
@@ -69,38 +68,8 @@ Buffer = Union[bytes, bytearray, memoryview, np.ndarray]
 __all__ = ["Engine", "EngineClosedError", "EngineOptions", "EngineStats", "NeutralFaceError", "faces_fused"]
 
 
-class NeutralFaceError(UGotMeError, ValueError):
-    """A neutral face image to register holds no usable face."""
-
-
 class EngineClosedError(UGotMeError, RuntimeError):
     """The Engine was used after close()."""
-
-
-@dataclass
-class TurnCounters:
-    """The Engine's own counts of turns (the other counters belong to their stages)."""
-
-    turns: int = 0  # answered turns, human and robot
-    robot_turns: int = 0
-    turn_errors: int = 0  # turns refused with TurnError
-    frames_tail: int = 0  # frames processed at the end of a turn rather than streamed
-    faces_encoded_tail: int = 0
-    faces_reused: int = 0  # speculative worker encodings reused by a turn
-
-
-@dataclass
-class EngineStats(VisionCounters, TurnCounters):
-    """Counters since start-up (a snapshot merged from each stage's own)."""
-
-    frames_received: int = 0
-    frames_refused: int = 0  # push_frame raised FrameDecodeError (oversized, bad raw size, format)
-    out_of_order_frames: int = 0
-    utterance_hints: int = 0  # begin_utterance calls
-    hints_used: int = 0  # human turns whose start matched the latest hint
-    follow_on_turns: int = 0  # human turns whose start matched the previous turn's end
-    worker_running: bool = False
-    untrained_components: list[str] = field(default_factory=list)
 
 
 class Engine:
@@ -141,8 +110,7 @@ class Engine:
                   if options.policy_table else ExpressionPolicy(seed=options.seed))
         self._turns = TurnPath(bundle, context_turns=options.context_turns, prompt=options.prompt,
                                max_frames=max_frames, policy=policy)
-        self._counters = TurnCounters()
-        self._counters_lock = threading.Lock()
+        self._tally = TurnTally()
         self._turn_lock = threading.Lock()  # serialises turns, reset, register_neutral
         self._turn_id = 0
         self._closed = False
@@ -211,11 +179,10 @@ class Engine:
         re-anchors its speculation there (against ``person_id``'s registered neutral face), so the
         turn ending this utterance reuses it. Raises TurnError for a bad start or person_id."""
         self._check_open()
-        if isinstance(start, bool) or not isinstance(start, numbers.Real) or not math.isfinite(start):
-            raise TurnError(f"utterance start {start!r} is not a finite number of seconds")
+        start = finite_seconds(start, "utterance start")
         if person_id is not None and (not isinstance(person_id, str) or not person_id):
             raise TurnError(f"person_id {person_id!r} must be a non-empty string")
-        self._hints.post(UtteranceHint(float(start), person_id, explicit=True))
+        self._hints.post(UtteranceHint(start, person_id, explicit=True))
 
     # --- turns ------------------------------------------------------------------------------
     def on_turn(self, text: str, start: Optional[float], end: float, speaker: Optional[str] = None,
@@ -229,7 +196,7 @@ class Engine:
             turn = Turn(text, speaker, bool(from_robot))
             start, end = turn_window(start, end, duration)
         except TurnError:
-            self._count(turn_errors=1)
+            self._tally.add(turn_errors=1)
             raise
         with self._turn_lock:
             self._turn_id += 1
@@ -239,21 +206,21 @@ class Engine:
             try:
                 return self._human_turn(turn, self._turn_id, start, end, match, t0)
             except TurnError:  # e.g. the training prompt needs a speaker name the turn lacks
-                self._count(turn_errors=1)
+                self._tally.add(turn_errors=1)
                 raise
 
     def _robot_turn(self, turn: Turn, turn_id: int, end: float, t0: float) -> TurnResult:
         self._turns.context.add(turn)
         self._hints.end_turn(end)  # the person's reply starts after the robot's turn
         self._worker.request_stream_reset()
-        self._count(turns=1, robot_turns=1)
+        self._tally.add(turns=1, robot_turns=1)
         return self._turns.result(turn_id, from_robot=True, notes=[Note(NoteCode.ROBOT_TURN)],
                                   timings=StageTimings(total_ms=(time.perf_counter() - t0) * 1e3))
 
     def _human_turn(self, turn: Turn, turn_id: int, start: float, end: float, match: HintMatch,
                     t0: float) -> TurnResult:
         timings = StageTimings()
-        notes = self._start_notes(start, match)
+        notes = match.notes(start, self._neutral)
         request = self._face_request(match)
         with self._worker.paused() as pause:  # the text path runs while the worker ends its frame
             text = self._turns.text_states(turn)
@@ -268,10 +235,11 @@ class Engine:
             answer = self._turns.answer(text, fused)
         timings.fusion_ms, timings.policy_ms = answer.fusion_ms, answer.policy_ms
         notes.extend(faces.notes)
-        notes.extend(self._face_notes(bool(refs), faces))
+        notes.extend(face_notes(faces, fused=self._faces_into_fusion, use_faces=self.options.use_faces,
+                                encoder_trained=self.manifest.graphs[ROLE_FACE].trained))
         self._turns.context.add(turn)
         self._hints.count(match)
-        self._count(turns=1, frames_tail=faces.tail_frames, faces_encoded_tail=faces.tail_encoded,
+        self._tally.add(turns=1, frames_tail=faces.tail_frames, faces_encoded_tail=faces.tail_encoded,
                     faces_reused=faces.reused)
         timings.total_ms = (time.perf_counter() - t0) * 1e3
         result = self._turns.result(turn_id, from_robot=False, notes=notes, timings=timings, answer=answer,
@@ -279,15 +247,6 @@ class Engine:
                                     frames_skipped=faces.frames_skipped, frames_failed=faces.frames_failed)
         log.debug("turn %d: %s (%d faces, %.1f ms)", turn_id, answer.emotion, len(fused), timings.total_ms)
         return result
-
-    def _start_notes(self, start: float, match: HintMatch) -> list[Note]:
-        notes = []
-        if match.hint is not None and start != match.start:
-            code = NoteCode.START_MOVED_TO_HINT if match.hinted else NoteCode.START_MOVED_TO_PREVIOUS_END
-            notes.append(Note(code, {"ms": (start - match.start) * 1e3}))
-        if match.person_id is not None and match.person_id not in self._neutral:
-            notes.append(Note(NoteCode.NO_NEUTRAL_FOR_PERSON, {"person_id": match.person_id}))
-        return notes
 
     def _face_request(self, match: HintMatch) -> TurnFaceRequest:
         opt = self.options
@@ -299,22 +258,6 @@ class Engine:
             tail_limit=opt.tail_max_frames if bounded else None,
             tail_limit_with_faces=opt.tail_max_frames_with_faces if bounded else None,
             face_limit=opt.tail_max_faces if bounded else None)
-
-    def _face_notes(self, any_frames: bool, faces: TurnFaces) -> list[Note]:
-        if not any_frames:
-            return [Note(NoteCode.NO_FRAMES)]
-        if faces.faces == 0:
-            return [Note(NoteCode.NO_SPEAKER_FACE)]
-        if not self._faces_into_fusion:
-            trained = self.manifest.graphs[ROLE_FACE].trained
-            return [Note(NoteCode.FACES_NOT_USED, {"faces": faces.faces, "use_faces": self.options.use_faces,
-                                                   "encoder": "trained" if trained else "untrained"})]
-        return []
-
-    def _count(self, **deltas: int) -> None:
-        with self._counters_lock:
-            for name, delta in deltas.items():
-                setattr(self._counters, name, getattr(self._counters, name) + delta)
 
     # --- neutral faces, reset, stats, close ---------------------------------------------------
     def register_neutral(self, person_id: str, image: Buffer, fmt: str = "jpeg",
@@ -330,13 +273,10 @@ class Engine:
         with self._turn_lock:
             with self._worker.paused() as pause:
                 pause.wait()
-                faces = self._detector.detect(frame.image, frame.channel_order)
-            k = choose_active(faces, frame.width, min_confidence=self._track_options.min_confidence,
-                              min_size=self._track_options.min_size)
-            if k is None:
-                raise NeutralFaceError(f"no face above the thresholds in the neutral image for {person_id!r} "
-                                       f"({len(faces)} detected)")
-            self._neutral[person_id] = self._pre.preprocess(frame.image, faces[k].box, frame.channel_order)
+                try:
+                    self._neutral[person_id] = self._store.neutral_face(frame)
+                except NeutralFaceError as exc:
+                    raise NeutralFaceError(f"{person_id!r}: {exc}") from exc
         log.info("registered neutral face for %r", person_id)
 
     def reset(self) -> None:
@@ -349,15 +289,8 @@ class Engine:
 
     def stats(self) -> EngineStats:
         """A snapshot of every stage's counters (plain ints: the worker need not stop)."""
-        with self._counters_lock:
-            turns = asdict(self._counters)
-        hints = self._hints
-        return EngineStats(**asdict(self._store.counters), **turns,
-                           frames_received=self._ring.received, frames_refused=self._ring.refused,
-                           out_of_order_frames=self._ring.out_of_order, utterance_hints=hints.posted,
-                           hints_used=hints.used, follow_on_turns=hints.follow_ons,
-                           worker_running=self._worker.running,
-                           untrained_components=list(self.manifest.untrained_components))
+        return EngineStats.merge(self._ring, self._store.counters, self._tally.snapshot(), self._hints,
+                                 self._worker.running, self.manifest.untrained_components)
 
     def wait_idle(self, timeout: float = 10.0) -> bool:
         """Block until the worker has processed every frame pushed so far (tests, offline runs)."""
@@ -377,22 +310,3 @@ class Engine:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-
-def turn_window(start: Optional[float], end: float, duration: Optional[float]) -> tuple[float, float]:
-    """A turn's (start, end) in seconds; ``start`` None: ``end - duration``. Raises TurnError."""
-    def number(v: object, what: str) -> float:
-        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
-            raise TurnError(f"turn {what} {v!r} is not a finite number of seconds")
-        return float(v)
-    end = number(end, "end")
-    if start is None:
-        if duration is None:
-            raise TurnError("a turn needs start or duration")
-        d = number(duration, "duration")
-        if d < 0:
-            raise TurnError(f"turn duration {d} is negative")
-        start = end - d
-    start = number(start, "start")
-    if start > end:
-        raise TurnError(f"turn start {start} is after its end {end}")
-    return start, end

@@ -17,7 +17,7 @@ from typing import Callable, Hashable, Optional
 
 import numpy as np
 
-from .active_speaker import SpeakerTrack, TrackOptions
+from .active_speaker import SpeakerTrack, TrackOptions, choose_active
 from .errors import FrameDecodeError, UGotMeError
 from .face_encoder import FaceEncoder
 from .face_preprocess import FacePreprocessor, NeutralNormaliser
@@ -28,9 +28,13 @@ from .ring_buffer import FrameRef, FrameRing
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FrameStatus", "FrameStore", "Processed", "VisionCounters"]
+__all__ = ["FrameStatus", "FrameStore", "NeutralFaceError", "Processed", "VisionCounters"]
 
 Detect = Callable[[DecodedFrame], list[FaceBox]]
+
+
+class NeutralFaceError(UGotMeError, ValueError):
+    """A neutral face image to register holds no usable face."""
 
 
 class FrameStatus(enum.IntEnum):
@@ -242,3 +246,13 @@ class FrameStore:
         except (UGotMeError, ValueError):
             return False
         return True
+
+    def neutral_face(self, frame: DecodedFrame) -> np.ndarray:
+        """A person's neutral face from one image: the centred confident face, preprocessed as the
+        encoder's inputs are ((3, S, S) float32). Raises NeutralFaceError when no face qualifies."""
+        faces = self.detector.detect(frame.image, frame.channel_order)
+        k = choose_active(faces, frame.width, min_confidence=self.track_options.min_confidence,
+                          min_size=self.track_options.min_size)
+        if k is None:
+            raise NeutralFaceError(f"no face above the thresholds in the neutral image ({len(faces)} detected)")
+        return self.pre.preprocess(frame.image, faces[k].box, frame.channel_order)

@@ -10,7 +10,6 @@ is printed to stdout: the TurnResult as a dict (an invalid turn prints ``{"line"
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import sys

@@ -16,8 +16,9 @@ needs only ``tokenizers`` and numpy). The layout reproduces the reference's SPCL
 
 Every turn's text first goes through ``normalise_text`` (the manifest's ``text_replacements``, as the
 paper's data code normalises each MELD utterance). Note that, as in the reference, the current turn
-appears twice: last in the context and again after the query prefix. The caller pads: ``pad_batch`` to ``max_tokens`` with ``pad_id`` (exact
-mode, as in training) or to the batch's longest row (dynamic mode).
+appears twice: last in the context and again after the query prefix. The caller pads: ``pad_batch``
+to ``max_tokens`` with ``pad_id`` (exact mode, as in training) or to the batch's longest row
+(dynamic mode).
 
 Huge text: a turn's text longer than ``MAX_CHARS_PER_TOKEN * max_tokens`` characters is cut to its
 last characters before tokenising (bounded cost; left truncation keeps only the last tokens anyway),

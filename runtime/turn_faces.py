@@ -23,7 +23,7 @@ from .notes import Note, NoteCode
 from .ring_buffer import FrameRef
 from .speculation import Speculation
 
-__all__ = ["TurnFaceRequest", "TurnFaces", "turn_faces", "select_frames", "FRAME_SELECTIONS"]
+__all__ = ["TurnFaceRequest", "TurnFaces", "turn_faces", "face_notes", "select_frames", "FRAME_SELECTIONS"]
 
 FRAME_SELECTIONS: tuple[str, ...] = ("first", "uniform")
 
@@ -212,3 +212,15 @@ def turn_faces(store: FrameStore, spec: Speculation, refs: list[FrameRef], req: 
     emb = np.stack([store.embedding(ref) for ref, _ in usable]).astype(np.float32, copy=False)
     return TurnFaces(emb, len(refs), len(win.seq), skipped, win.tail, len(missing),
                      len(usable) - len(missing), notes, failed)
+
+
+def face_notes(faces: TurnFaces, *, fused: bool, use_faces: str, encoder_trained: bool) -> list[Note]:
+    """Why a turn was answered from text alone, if it was (``fused``: faces go into the fusion)."""
+    if faces.frames_in_window == 0:
+        return [Note(NoteCode.NO_FRAMES)]
+    if faces.faces == 0:
+        return [Note(NoteCode.NO_SPEAKER_FACE)]
+    if not fused:
+        return [Note(NoteCode.FACES_NOT_USED, {"faces": faces.faces, "use_faces": use_faces,
+                                               "encoder": "trained" if encoder_trained else "untrained"})]
+    return []

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
-from typing import Optional
+from typing import Container, Optional
+
+from .notes import Note, NoteCode
 
 __all__ = ["UtteranceHint", "HintMatch", "HintBoard"]
 
@@ -42,6 +44,16 @@ class HintMatch:
     def follow_on(self) -> bool:
         """The turn matched the previous turn's end."""
         return self.hint is not None and not self.hint.explicit
+
+    def notes(self, asked_start: float, registered: Container[str]) -> list[Note]:
+        """Notes on the match: the start moved, and a named person without a neutral face."""
+        notes = []
+        if self.hint is not None and asked_start != self.start:
+            code = NoteCode.START_MOVED_TO_HINT if self.hinted else NoteCode.START_MOVED_TO_PREVIOUS_END
+            notes.append(Note(code, {"ms": (asked_start - self.start) * 1e3}))
+        if self.person_id is not None and self.person_id not in registered:
+            notes.append(Note(NoteCode.NO_NEUTRAL_FOR_PERSON, {"person_id": self.person_id}))
+        return notes
 
 
 class HintBoard:
