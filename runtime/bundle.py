@@ -85,6 +85,36 @@ def check_graph(role: str, spec: GraphSpec, session: ort.InferenceSession) -> No
         raise ManifestError(f"graph {role} does not match the manifest: " + "; ".join(diffs))
 
 
+def _check_roles(roles: Sequence[str]) -> None:
+    unknown = [r for r in roles if r not in GRAPH_ROLES]
+    if unknown:
+        raise ManifestError(f"unknown graph roles {unknown}; known: {GRAPH_ROLES}")
+
+
+def _open_sessions(path: Path, manifest: Manifest, roles: Sequence[str], options: BundleOptions,
+                   check_file: bool) -> Bundle:
+    """One checked session per role (``check_file``: the chosen file's presence and sha256 first)."""
+    sessions: dict[str, ort.InferenceSession] = {}
+    chosen: dict[str, GraphFile] = {}
+    for role in roles:
+        spec = manifest.graphs[role]
+        gf = choose_file(role, spec, options.precision)
+        file = path / gf.file
+        if check_file:
+            if not file.is_file():
+                raise ManifestError(f"graph {role}: {gf.file} missing from bundle {path}")
+            if options.verify_hashes and sha256_file(file) != gf.sha256:
+                raise ManifestError(f"graph {role}: {gf.file} sha256 differs from the manifest")
+        try:
+            sess = make_session(file, options.session_for(role))
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise ManifestError(f"graph {role}: {gf.file} could not be loaded: {exc}") from exc
+        check_graph(role, spec, sess)
+        sessions[role], chosen[role] = sess, gf
+        log.info("loaded %s: %s (%s)%s", role, gf.file, gf.precision, "" if spec.trained else " [UNTRAINED]")
+    return Bundle(path, manifest, sessions, chosen)
+
+
 def open_bundle(path: Path, options: Optional[BundleOptions] = None,
                 skip_roles: Sequence[str] = ()) -> Bundle:
     """Open a bundle folder: the manifest validated, every file's sha256 checked (the whole
@@ -93,30 +123,16 @@ def open_bundle(path: Path, options: Optional[BundleOptions] = None,
     options = options or BundleOptions()
     path = Path(path)
     manifest = Manifest.load(path)
-    unknown = [r for r in skip_roles if r not in GRAPH_ROLES]
-    if unknown:
-        raise ManifestError(f"unknown graph roles {unknown}; known: {GRAPH_ROLES}")
+    _check_roles(skip_roles)
     if options.verify_hashes:
         verify_hashes(manifest, path)
-    sessions: dict[str, ort.InferenceSession] = {}
-    chosen: dict[str, GraphFile] = {}
-    for role in GRAPH_ROLES:
-        if role in skip_roles:
-            log.info("not loaded: %s (not used)", role)
-            continue
-        spec = manifest.graphs[role]
-        gf = choose_file(role, spec, options.precision)
-        try:
-            sess = make_session(path / gf.file, options.session_for(role))
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise ManifestError(f"graph {role}: {gf.file} could not be loaded: {exc}") from exc
-        check_graph(role, spec, sess)
-        sessions[role], chosen[role] = sess, gf
-        log.info("loaded %s: %s (%s)%s", role, gf.file, gf.precision,
-                 "" if spec.trained else " [UNTRAINED]")
+    for role in skip_roles:
+        log.info("not loaded: %s (not used)", role)
+    bundle = _open_sessions(path, manifest, [r for r in GRAPH_ROLES if r not in skip_roles], options,
+                            check_file=False)
     if manifest.untrained_components:
         log.warning("bundle %s has untrained components: %s", path, ", ".join(manifest.untrained_components))
-    return Bundle(path, manifest, sessions, chosen)
+    return bundle
 
 
 def open_graphs(path: Path, roles: Sequence[str], options: Optional[BundleOptions] = None) -> Bundle:
@@ -129,27 +145,8 @@ def open_graphs(path: Path, roles: Sequence[str], options: Optional[BundleOption
     options = options or BundleOptions()
     path = Path(path)
     manifest = Manifest.load(path)
-    unknown = [r for r in roles if r not in GRAPH_ROLES]
-    if unknown:
-        raise ManifestError(f"unknown graph roles {unknown}; known: {GRAPH_ROLES}")
-    sessions: dict[str, ort.InferenceSession] = {}
-    chosen: dict[str, GraphFile] = {}
-    for role in roles:
-        spec = manifest.graphs[role]
-        gf = choose_file(role, spec, options.precision)
-        file = path / gf.file
-        if not file.is_file():
-            raise ManifestError(f"graph {role}: {gf.file} missing from bundle {path}")
-        if options.verify_hashes and sha256_file(file) != gf.sha256:
-            raise ManifestError(f"graph {role}: {gf.file} sha256 differs from the manifest")
-        try:
-            sess = make_session(file, options.session_for(role))
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise ManifestError(f"graph {role}: {gf.file} could not be loaded: {exc}") from exc
-        check_graph(role, spec, sess)
-        sessions[role], chosen[role] = sess, gf
-        log.info("loaded %s: %s (%s)", role, gf.file, gf.precision)
-    return Bundle(path, manifest, sessions, chosen)
+    _check_roles(roles)
+    return _open_sessions(path, manifest, roles, options, check_file=True)
 
 
 def spec_names(specs: list[TensorSpec]) -> list[str]:

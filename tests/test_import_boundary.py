@@ -19,19 +19,17 @@ FORBIDDEN = ("torch", "onnx", "transformers")
 PACKAGES = ("ugotme.runtime", "ugotme.server", "ugotme.robot_client")
 
 CHILD = textwrap.dedent("""
-    import importlib, importlib.util, json, pkgutil, sys
+    import importlib, json, pkgutil, sys
     bundle = sys.argv[1]
     imported, failed = [], {}
     for pkg in %(packages)r:
-        if importlib.util.find_spec(pkg) is None:
-            continue  # package not written yet
         mod = importlib.import_module(pkg)
         imported.append(pkg)
         for info in pkgutil.walk_packages(mod.__path__, pkg + "."):
             try:
                 importlib.import_module(info.name)
                 imported.append(info.name)
-            except Exception as exc:  # another module's own problem: reported, not our concern here
+            except Exception as exc:  # noqa: BLE001 - every failure is reported to the parent
                 failed[info.name] = repr(exc)
     from ugotme.runtime.engine import Engine, EngineOptions
     with Engine.from_bundle(bundle, EngineOptions(seed=0)) as eng:
@@ -53,6 +51,5 @@ def test_runtime_server_client_stay_torch_free(tmp_path):
     assert report["forbidden"] == [], f"torch-free modules pulled in {report['forbidden']}"
     assert "ugotme.runtime.engine" in report["imported"] and "ugotme.runtime.text" in report["imported"]
     assert report["emotion"] is not None
-    if report["failed"]:
-        import warnings
-        warnings.warn(f"modules that failed to import (not a boundary problem): {report['failed']}")
+    assert report["failed"] == {}, f"modules that failed to import: {report['failed']}"
+    assert set(PACKAGES) <= set(report["imported"])
