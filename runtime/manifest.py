@@ -16,11 +16,11 @@ import dataclasses
 import hashlib
 import json
 import logging
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Union
+
+from ugotme.strict_json import decode
 
 from .errors import ManifestError
 
@@ -290,7 +290,7 @@ class Manifest:
         if version != FORMAT_VERSION:
             raise ManifestError(
                 f"manifest format_version {version!r} is not supported (this runtime reads {FORMAT_VERSION})")
-        manifest = _build(cls, data, "manifest")
+        manifest = decode(cls, data, "manifest", ManifestError, finite=False)
         manifest.validate()
         return manifest
 
@@ -368,68 +368,3 @@ def verify_hashes(manifest: Manifest, bundle_dir: Path) -> None:
             problems.append(f"{rel}: sha256 {actual[:12]}... != manifest {expected[:12]}...")
     if problems:
         raise ManifestError(f"bundle {bundle_dir} does not match its manifest: " + "; ".join(problems))
-
-
-# --- strict dict -> dataclass conversion (unknown or missing keys are errors) -----------------
-
-def _build(tp: Any, value: Any, where: str) -> Any:
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ManifestError(f"{where}: expected an object, got {type(value).__name__}")
-        hints = typing.get_type_hints(tp)
-        flds = {f.name: f for f in dataclasses.fields(tp)}
-        unknown = sorted(set(value) - set(flds))
-        if unknown:
-            raise ManifestError(f"{where}: unknown keys {unknown}")
-        kwargs = {}
-        for name, f in flds.items():
-            if name not in value:
-                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                    raise ManifestError(f"{where}: missing key {name!r}")
-                continue
-            kwargs[name] = _build(hints[name], value[name], f"{where}.{name}")
-        try:
-            return tp(**kwargs)
-        except ManifestError:
-            raise
-        except (TypeError, ValueError) as exc:
-            raise ManifestError(f"{where}: {exc}") from exc
-    if origin in (Union, types.UnionType):
-        errors = []
-        for arg in typing.get_args(tp):
-            try:
-                return _build(arg, value, where)
-            except ManifestError as exc:
-                errors.append(str(exc))
-        raise ManifestError(f"{where}: {value!r} fits none of {typing.get_args(tp)}")
-    if origin is list:
-        (arg,) = typing.get_args(tp)
-        if not isinstance(value, list):
-            raise ManifestError(f"{where}: expected a list")
-        return [_build(arg, v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            raise ManifestError(f"{where}: expected a list")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_build(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
-        if len(args) != len(value):
-            raise ManifestError(f"{where}: expected {len(args)} items, got {len(value)}")
-        return tuple(_build(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
-    if origin is dict:
-        kt, vt = typing.get_args(tp)
-        if not isinstance(value, dict):
-            raise ManifestError(f"{where}: expected an object")
-        return {_build(kt, k, where): _build(vt, v, f"{where}.{k}") for k, v in value.items()}
-    if tp is Any:
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ManifestError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if tp in (int, str, bool):
-        if type(value) is not tp:
-            raise ManifestError(f"{where}: expected {tp.__name__}, got {value!r}")
-        return value
-    raise ManifestError(f"{where}: unsupported type {tp}")
