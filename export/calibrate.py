@@ -105,7 +105,9 @@ def calibrate_checkpoint(checkpoint: Path, meld_dir: Path, out: Path, batch_size
 
     from . import meld
     from .checkpoint import load_checkpoint, save_checkpoint
-    from .train import TrainError, TrainOptions, _Runner, build_examples, example_logits, text_config_for
+    from .train_data import build_examples, text_config_for
+    from .train_options import TrainError, TrainOptions
+    from .train_runner import Runner, example_logits
 
     torch.set_num_threads(max(1, threads))
     loaded = load_checkpoint(Path(checkpoint), fmt="ugotme")
@@ -126,7 +128,7 @@ def calibrate_checkpoint(checkpoint: Path, meld_dir: Path, out: Path, batch_size
     if opts.limit_dialogues > 0:  # as the run was trained (tests, smoke runs)
         dialogues = dialogues[:opts.limit_dialogues]
     examples = build_examples(dialogues, tokenizer, text_cfg)
-    runner = _Runner(model, dataclasses.replace(opts, faces_dir="", bf16=False), None, examples, None)
+    runner = Runner(model, dataclasses.replace(opts, faces_dir="", bf16=False), None, examples, None)
     logits = example_logits(runner, batch_size)
     gold = np.array([e.label for e in examples])
     fit = fit_class_bias(logits, gold)

@@ -15,10 +15,10 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
 from ugotme.export import meld  # noqa: E402
-from ugotme.export.train import (PRESETS, Example, TextStateCache, TrainError, _additive_mask,  # noqa: E402
-                                 _cosine_with_warmup, _pad_ids, build_examples, encoder_layers,
-                                 load_text_encoder, options_for_preset, state_path, text_config_for,
-                                 train)
+from ugotme.export.train import (PRESETS, Example, TrainError, build_examples, cosine_with_warmup,  # noqa: E402
+                                 load_text_encoder, options_for_preset, state_path, text_config_for, train)
+from ugotme.export.train_data import TextStateCache, encoder_layers, pad_ids  # noqa: E402
+from ugotme.export.train_runner import additive_mask  # noqa: E402
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"
 needs_meld = pytest.mark.skipif(not (MELD_DIR / "train_sent_emo.csv").is_file(), reason="MELD csv absent")
@@ -62,7 +62,7 @@ def test_presets_hold_the_paper_recipe():
 
 
 def test_cosine_schedule_with_warmup():
-    f = _cosine_with_warmup(100, 10)
+    f = cosine_with_warmup(100, 10)
     assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
     assert f(10) == pytest.approx(1.0) and f(55) == pytest.approx(0.5) and f(100) == pytest.approx(0.0)
 
@@ -92,8 +92,8 @@ def test_cached_bottom_plus_top_layers_equals_full_encoder():
     with torch.no_grad():
         h = states
         for layer in list(encoder_layers(enc))[4:]:
-            h = layer(h, _additive_mask(mask, h.dtype))
-        ids, m2 = _pad_ids([e.ids for e in ex], 0, None)
+            h = layer(h, additive_mask(mask, h.dtype))
+        ids, m2 = pad_ids([e.ids for e in ex], 0, None)
         ref = enc(input_ids=ids, attention_mask=m2).last_hidden_state
     real = mask.bool()
     assert torch.equal(mask, m2)
@@ -167,20 +167,20 @@ def test_checkpoint_averaging_is_the_mean_of_the_last_epochs(runs):
 
 
 def test_averaging_sums_round_trip_and_restore(tmp_path):
-    from ugotme.export.train import _Averaging
+    from ugotme.export.train_state import Averaging
 
     lin = torch.nn.Linear(3, 2)
     params = dict(lin.named_parameters())
     snaps = []
-    avg = _Averaging()
+    avg = Averaging()
     for epoch, scale in ((4, 1.0), (5, 3.0)):
         with torch.no_grad():
             lin.weight.fill_(scale)
             lin.bias.fill_(-scale)
         snaps.append({k: v.detach().clone() for k, v in params.items()})
         avg.add(epoch, params)
-    torch.save({"average": avg.to_state()}, tmp_path / "state.pt")  # as _write_state stores it
-    back = _Averaging.from_state(torch.load(tmp_path / "state.pt", weights_only=True))
+    torch.save({"average": avg.to_state()}, tmp_path / "state.pt")  # as write_state stores it
+    back = Averaging.from_state(torch.load(tmp_path / "state.pt", weights_only=True))
     assert back.epochs == [4, 5] and back.record is None
     torch.testing.assert_close(back.mean("weight"), torch.full((2, 3), 2.0))
     back._final = {k: v.detach().clone() for k, v in params.items()}
