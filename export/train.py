@@ -38,7 +38,7 @@ from ugotme.runtime.manifest import LABELS, FacePreprocess, TextConfig
 
 from . import meld
 from .checkpoint import save_checkpoint
-from .metrics import format_table
+from .metrics import F1Report, format_table
 from .train_data import (Example, FaceStore, TextStateCache, build_examples, encoder_layers, index_batches,
                          load_text_encoder, text_config_for)
 from .train_options import PRESETS, TrainError, TrainOptions, options_for_preset
@@ -290,18 +290,29 @@ def _train_one_epoch(run: _Run, epoch: int, t0: float) -> float:
 def _try_average(run: _Run, progress: Progress, averaging: Averaging) -> None:
     """Evaluate the mean of the last epochs' weights on dev; save it as the checkpoint when it
     beats the best single epoch. The state keeps the last epoch's weights (resume goes on from
-    them)."""
-    averaging.evaluate(run.trainable, run.runners["dev"], run.eval_batch, progress.best_f1)
-    record = averaging.record
+    them), so the live weights come back after."""
+    with averaging.mean_loaded(run.trainable):
+        _, report = evaluate_examples(run.runners["dev"], run.eval_batch)
+        averaging.record = record = _average_record(averaging, report, progress.best_f1)
+        _log_average(record, report, progress)
+        if record.kept:  # the checkpoint is the mean, saved while it is loaded
+            progress.best_f1, progress.best_epoch = record.dev_weighted_f1, record.epochs[-1]
+            _save_best(run, progress, record)
+    write_state(state_path(run.out), run.model, run.optimizer, run.scheduler, run.opts, progress, averaging)
+
+
+def _average_record(averaging: Averaging, report: F1Report, best_f1: float) -> AverageRecord:
+    """The mean's dev figures; kept when its weighted-F1 beats ``best_f1``."""
+    return AverageRecord(list(averaging.epochs), report.weighted_f1, report.accuracy, dict(report.per_class),
+                         report.weighted_f1 > best_f1)
+
+
+def _log_average(record: AverageRecord, report: F1Report, progress: Progress) -> None:
+    """The mean's figures next to the best single epoch's, and whether it is kept."""
     log.info("mean of the weights after epochs %s: dev w-F1 %.2f, acc %.2f (best single epoch %d: "
              "%.2f) -> %s\n%s", record.epochs, record.dev_weighted_f1, record.dev_accuracy, progress.best_epoch,
              progress.best_f1, "kept" if record.kept else "not kept",
-             format_table(averaging.report, "dev, mean of epochs " + ", ".join(map(str, record.epochs))))
-    if record.kept:  # the model holds the mean (evaluate loaded it)
-        progress.best_f1, progress.best_epoch = record.dev_weighted_f1, record.epochs[-1]
-        _save_best(run, progress, record)
-    averaging.restore(run.trainable)  # the state keeps the last epoch's weights (resume goes on from them)
-    write_state(state_path(run.out), run.model, run.optimizer, run.scheduler, run.opts, progress, averaging)
+             format_table(report, "dev, mean of epochs " + ", ".join(map(str, record.epochs))))
 
 
 def _save_best(run: _Run, progress: Progress, average: Optional[AverageRecord] = None) -> None:

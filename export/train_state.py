@@ -12,16 +12,15 @@ import dataclasses
 import json
 import logging
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Iterator, Optional
 
 import torch
 from torch import nn
 
-from .metrics import F1Report
 from .train_options import TrainError, TrainOptions
-from .train_runner import Runner, evaluate_examples
 from .vl2e import VL2E
 
 log = logging.getLogger(__name__)
@@ -77,9 +76,7 @@ class Averaging:
                  record: Optional[AverageRecord] = None) -> None:
         self.epochs = list(epochs or [])
         self.sums = dict(sums or {})
-        self.record = record
-        self.report: Optional[F1Report] = None  # set by evaluate (not kept in the state)
-        self._final: dict[str, torch.Tensor] = {}
+        self.record = record  # set once the mean was evaluated (kept in the state: not evaluated twice)
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> "Averaging":
@@ -105,31 +102,22 @@ class Averaging:
         """The mean of parameter ``name`` over the added epochs."""
         return self.sums[name] / len(self.epochs)
 
-    def load_mean(self, params: dict[str, nn.Parameter]) -> None:
-        """Copy the mean into ``params``."""
-        with torch.no_grad():
-            for name, p in params.items():
-                p.copy_(self.mean(name).to(p.dtype))
-
-    def evaluate(self, params: dict[str, nn.Parameter], dev: Runner, batch_size: int, best_f1: float) -> None:
-        """Load the mean into ``params`` and evaluate it on dev (the live weights are kept aside
-        for ``restore``)."""
+    @contextmanager
+    def mean_loaded(self, params: dict[str, nn.Parameter]) -> Iterator[None]:
+        """Within the block ``params`` hold the mean; on exit they hold their live weights again."""
         missing = sorted(set(params) - set(self.sums))
         if missing:
             raise TrainError(f"checkpoint averaging: no sum for {missing[:3]} (state from another run?)")
-        self._final = {n: p.detach().clone() for n, p in params.items()}
-        self.load_mean(params)
-        _, report = evaluate_examples(dev, batch_size)
-        self.report = report
-        self.record = AverageRecord(list(self.epochs), report.weighted_f1, report.accuracy,
-                                    dict(report.per_class), report.weighted_f1 > best_f1)
-
-    def restore(self, params: dict[str, nn.Parameter]) -> None:
-        """Copy the live weights ``evaluate`` kept aside back into ``params``."""
+        live = {n: p.detach().clone() for n, p in params.items()}
         with torch.no_grad():
-            for name, value in self._final.items():
-                params[name].copy_(value)
-        self._final = {}
+            for name, p in params.items():
+                p.copy_(self.mean(name).to(p.dtype))
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for name, value in live.items():
+                    params[name].copy_(value)
 
 
 def state_path(out: Path) -> Path:

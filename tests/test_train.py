@@ -183,11 +183,18 @@ def test_averaging_sums_round_trip_and_restore(tmp_path):
     back = Averaging.from_state(torch.load(tmp_path / "state.pt", weights_only=True))
     assert back.epochs == [4, 5] and back.record is None
     torch.testing.assert_close(back.mean("weight"), torch.full((2, 3), 2.0))
-    back._final = {k: v.detach().clone() for k, v in params.items()}
-    back.load_mean(params)
-    assert float(lin.bias.detach()[0]) == -2.0
-    back.restore(params)
+    with back.mean_loaded(params):
+        assert float(lin.bias.detach()[0]) == -2.0
+        torch.testing.assert_close(lin.weight.detach(), torch.full((2, 3), 2.0))
     torch.testing.assert_close(lin.weight.detach(), snaps[-1]["weight"])
+    # the live weights come back when the block fails too; a parameter without a sum is refused
+    with pytest.raises(RuntimeError, match="inside"):
+        with back.mean_loaded(params):
+            raise RuntimeError("inside")
+    torch.testing.assert_close(lin.bias.detach(), snaps[-1]["bias"])
+    with pytest.raises(TrainError, match="no sum"):
+        with back.mean_loaded({"other": torch.nn.Parameter(torch.zeros(1))}):
+            pass
 
 
 def test_average_last_options():
