@@ -117,11 +117,11 @@ def calibrate_checkpoint(checkpoint: Path, meld_dir: Path, out: Path, batch_size
     options = dict((extra.get("training") or {}).get("options") or {})
     if not options:
         raise TrainError(f"{checkpoint}: no training options recorded (not written by `ugotme train`)")
-    names = {f.name for f in dataclasses.fields(TrainOptions)}
-    opts = TrainOptions(**{k: v for k, v in options.items() if k in names})
+    opts = TrainOptions.from_dict(options)
     model = loaded.model.eval()
     with tempfile.TemporaryDirectory() as work:
-        text_cfg, tokenizer = text_config_for(Path(opts.text_encoder_dir), Path(work), max_tokens=opts.max_tokens,
+        text_cfg, tokenizer = text_config_for(Path(opts.text_encoder_dir), Path(work),
+                                              max_tokens=opts.model.text_max_tokens,
                                               hidden_size=model.config.text_hidden,
                                               context_turns=opts.context_turns)
     dialogues = meld.read_split(Path(meld_dir), "dev")

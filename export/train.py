@@ -41,7 +41,7 @@ from .checkpoint import save_checkpoint
 from .metrics import F1Report, format_table
 from .train_data import (Example, FaceStore, TextStateCache, build_examples, encoder_layers, index_batches,
                          load_text_encoder, text_config_for)
-from .train_options import PRESETS, TrainError, TrainOptions, options_for_preset
+from .train_options import PRESETS, TrainError, TrainOptions, architecture, options_for_preset
 from .train_runner import Runner, evaluate_examples
 from .train_state import (AverageRecord, Averaging, EpochRecord, Progress, read_state, resume, state_path,
                           write_state)
@@ -140,7 +140,7 @@ def _prepare(opts: TrainOptions, out: Path) -> _Run:
     order: the model's random initialisation follows the seed)."""
     text_encoder = load_text_encoder(Path(opts.text_encoder_dir))
     text_cfg, tokenizer = text_config_for(Path(opts.text_encoder_dir), out.with_name(out.name + ".tokenizer"),
-                                          max_tokens=opts.max_tokens,
+                                          max_tokens=opts.model.text_max_tokens,
                                           hidden_size=int(text_encoder.config.hidden_size),
                                           context_turns=opts.context_turns)
     splits = {split: _split_examples(opts, split, tokenizer, text_cfg) for split in ("train", "dev")}
@@ -179,7 +179,7 @@ def _face_stores(opts: TrainOptions, splits: dict[str, list[Example]],
     if not opts.faces_dir:
         return faces, with_faces
     for split, ex in splits.items():
-        faces[split] = FaceStore(Path(opts.faces_dir) / split, FacePreprocess(max_frames=opts.max_frames))
+        faces[split] = FaceStore(Path(opts.faces_dir) / split, FacePreprocess(max_frames=opts.model.max_frames))
         found = faces[split].count([e.key for e in ex])
         with_faces += found
         log.info("faces: %d of %d %s utterances have a face sequence", found, len(ex), split)
@@ -317,7 +317,7 @@ def _log_average(record: AverageRecord, report: F1Report, progress: Progress) ->
 
 def _save_best(run: _Run, progress: Progress, average: Optional[AverageRecord] = None) -> None:
     """Write the model as it is now to ``run.out`` (our checkpoint format) with the run's record."""
-    extra = {"training": {"options": dataclasses.asdict(run.opts), "best_epoch": progress.best_epoch,
+    extra = {"training": {"options": run.opts.to_dict(), "best_epoch": progress.best_epoch,
                           "best_dev_weighted_f1": progress.best_f1,
                           "best_model": describe_best(progress.best_epoch, average),
                           "average": dataclasses.asdict(average) if average else None,
@@ -331,11 +331,8 @@ def _save_best(run: _Run, progress: Progress, average: Optional[AverageRecord] =
 # --- optimisation --------------------------------------------------------------------------------
 
 def _model_config(opts: TrainOptions, text_encoder: nn.Module, text_cfg: TextConfig) -> VL2EConfig:
-    """The VL2E sizes of ``opts`` with the text side of the text encoder and the tokenizer (pad id)."""
-    return VL2EConfig.for_text_encoder(
-        text_encoder.config, variant=opts.variant, hidden=opts.hidden, heads=opts.heads, ffn=opts.ffn,
-        vision_layers=opts.vision_layers, cross_layers=opts.cross_layers, dropout=opts.dropout,
-        max_frames=opts.max_frames, text_max_tokens=opts.max_tokens, pad_id=text_cfg.pad_id)
+    """``opts.model`` with its text side from the text encoder (sizes, config) and the tokenizer (pad id)."""
+    return VL2EConfig.for_text_encoder(text_encoder.config, **architecture(opts.model), pad_id=text_cfg.pad_id)
 
 
 def _freeze(model: VL2E, opts: TrainOptions) -> int:

@@ -47,7 +47,7 @@ class Runner:
         masked scores with float32's minimum, which bfloat16 cannot hold.
         """
         cfg = self.model.config
-        pad_to = self.opts.max_tokens if self.exact else None
+        pad_to = self.opts.model.text_max_tokens if self.exact else None
         with bf16_autocast(self.opts.bf16):
             if self.cache is None:
                 ids, mask = pad_ids([self.examples[i].ids for i in indices], cfg.pad_id, pad_to)
@@ -59,7 +59,7 @@ class Runner:
                     for layer in self.top:
                         states = layer(states, add)
         states = states.float()
-        frames = self.opts.max_frames if self.exact else None
+        frames = self.opts.model.max_frames if self.exact else None
         if self.faces is None:
             f = frames or 1
             emb = torch.zeros(len(indices), f, cfg.face_dim)

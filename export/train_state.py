@@ -133,7 +133,7 @@ def write_state(path: Path, model: VL2E, optimizer: torch.optim.Optimizer, sched
     payload = {"format": STATE_FORMAT, "epoch": progress.epoch, "best_f1": progress.best_f1,
                "best_epoch": progress.best_epoch,
                "history": [dataclasses.asdict(h) for h in progress.history],
-               "options": json.loads(json.dumps(dataclasses.asdict(opts))),
+               "options": opts.to_dict(),
                "model": {k: v.detach().clone() for k, v in model.state_dict().items()},
                "optimizer": optimizer.state_dict(), "scheduler": sched,
                "rng_torch": torch.get_rng_state(), "average": averaging.to_state()}
@@ -141,6 +141,13 @@ def write_state(path: Path, model: VL2E, optimizer: torch.optim.Optimizer, sched
     torch.save(payload, tmp)
     os.replace(tmp, path)
     log.info("training state after epoch %d -> %s", progress.epoch, path)
+
+
+def _comparable(opts: TrainOptions) -> dict[str, Any]:
+    """The options as one flat dict of plain values (architecture fields as 'model.<field>')."""
+    data = opts.to_dict()
+    model = data.pop("model")
+    return data | {f"model.{k}": v for k, v in model.items()}
 
 
 def read_state(path: Path, opts: TrainOptions) -> dict[str, Any]:
@@ -151,9 +158,11 @@ def read_state(path: Path, opts: TrainOptions) -> dict[str, Any]:
     state = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
         raise TrainError(f"{path}: not a training-state file")
-    # An option newer than the state file is read as its default (what that run did without it).
-    stored = {f.name: f.default for f in dataclasses.fields(TrainOptions)} | dict(state["options"])
-    current = dataclasses.asdict(opts)
+    try:
+        stored = _comparable(TrainOptions.from_dict(state["options"]))
+    except (KeyError, TrainError) as exc:
+        raise TrainError(f"{path}: unreadable options: {exc}") from exc
+    current = _comparable(opts)
     diff = sorted(k for k in current if k not in _RESUME_FREE and stored.get(k) != current[k])
     if diff:
         raise TrainError(f"{path}: options differ from the stored run: "

@@ -15,8 +15,9 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
 from ugotme.export import meld  # noqa: E402
-from ugotme.export.train import (PRESETS, Example, TrainError, build_examples, cosine_with_warmup,  # noqa: E402
-                                 load_text_encoder, options_for_preset, state_path, text_config_for, train)
+from ugotme.export.train import (PRESETS, Example, TrainError, TrainOptions, build_examples,  # noqa: E402
+                                 cosine_with_warmup, load_text_encoder, options_for_preset, state_path,
+                                 text_config_for, train)
 from ugotme.export.train_data import TextStateCache, encoder_layers, pad_ids  # noqa: E402
 from ugotme.export.train_runner import additive_mask  # noqa: E402
 
@@ -53,8 +54,8 @@ def test_presets_hold_the_paper_recipe():
     p = PRESETS["paper"]
     assert (p["lr"], p["lr_new"], p["weight_decay"], p["batch_size"], p["accumulation"], p["epochs"],
             p["warmup"], p["grad_clip"], p["train_text_layers"]) == (4e-7, 4e-7, 0.05, 16, 2, 20, 0.02, 10.0, -1)
-    assert (p["variant"], p["padding"], p["hidden"], p["max_tokens"], p["max_frames"]) == (
-        "reference", "exact", 768, 256, 100)
+    assert (p["model"].variant, p["padding"], p["model"].hidden, p["model"].text_max_tokens,
+            p["model"].max_frames) == ("reference", "exact", 768, 256, 100)
     with pytest.raises(TrainError, match="padding"):
         options_for_preset("paper", meld_dir="m", text_encoder_dir="t", out="o", padding="dynamic")
     with pytest.raises(TrainError):
@@ -206,6 +207,49 @@ def test_average_last_options():
     assert options_for_preset("paper", **base).averaged_epochs == 0
     with pytest.raises(TrainError, match="average_last"):
         options_for_preset("cpu", average_last=1, **base)
+
+
+def test_options_hold_the_architecture_once():
+    """Size flags change the preset's VL2EConfig; records round-trip, and flat records of runs
+    from before TrainOptions.model read into it (options newer than a record: their defaults)."""
+    from ugotme.export.train_options import MODEL_FIELDS
+    from ugotme.export.vl2e import VL2EConfig
+
+    base = dict(meld_dir="m", text_encoder_dir="t", out="o")
+    cpu = options_for_preset("cpu", **base)
+    assert isinstance(cpu.model, VL2EConfig) and cpu.model == PRESETS["cpu"]["model"]
+    assert (cpu.model.variant, cpu.model.hidden, cpu.model.heads, cpu.model.ffn) == ("masked", 256, 8, 512)
+    assert not any(hasattr(cpu, name) for name in ("hidden", "heads", "ffn", "variant", "max_tokens"))
+    tiny = options_for_preset("cpu", hidden=16, heads=2, ffn=32, max_tokens=64, variant=None, **base)
+    assert (tiny.model.hidden, tiny.model.heads, tiny.model.ffn, tiny.model.text_max_tokens,
+            tiny.model.variant) == (16, 2, 32, 64, "masked")
+    with pytest.raises(TrainError, match="multiple of heads"):
+        options_for_preset("cpu", hidden=10, heads=3, **base)
+    record = tiny.to_dict()
+    assert set(record["model"]) == set(MODEL_FIELDS) and "text_encoder_config" not in record["model"]
+    assert TrainOptions.from_dict(record) == tiny
+    flat = {k: v for k, v in record.items() if k != "model"} | {
+        "variant": "masked", "hidden": 16, "heads": 2, "ffn": 32, "vision_layers": 2, "cross_layers": 2,
+        "dropout": 0.1, "max_tokens": 64, "max_frames": 100, "retired_option": 1}
+    del flat["average_last"]
+    old = TrainOptions.from_dict(flat)
+    assert old.model == tiny.model and old.average_last == 0 and old.lr_new == tiny.lr_new
+
+
+def test_resume_reads_flat_state_records(tmp_path):
+    """A state file of a run from before TrainOptions.model (flat hidden/ffn/max_tokens options)."""
+    from ugotme.export.train_state import STATE_FORMAT, read_state
+
+    opts = options_for_preset("cpu", meld_dir="m", text_encoder_dir="t", out=str(tmp_path / "o.pt"), ffn=64)
+    record = opts.to_dict()
+    flat = {k: v for k, v in record.items() if k != "model"} | {
+        ("max_tokens" if k == "text_max_tokens" else k): v for k, v in record["model"].items()}
+    path = tmp_path / "old.state.pt"
+    torch.save({"format": STATE_FORMAT, "options": flat}, path)
+    assert read_state(path, opts)["options"] == flat
+    assert read_state(path, TrainOptions.from_dict(record | {"resume": True, "threads": 1}))
+    with pytest.raises(TrainError, match="model.ffn 64 -> 32"):
+        read_state(path, options_for_preset("cpu", meld_dir="m", text_encoder_dir="t", out="o", ffn=32))
 
 
 @pytest.mark.slow
