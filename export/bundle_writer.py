@@ -50,11 +50,6 @@ MELD_ENV = "UGOTME_MELD_DIR"
 VARIANTS = ("reference", "masked")
 PADDINGS = ("exact", "dynamic")
 FORMATS = ("auto", "ugotme", "reference")
-# Untrained default-bundle fusion sizes: those of the CPU training preset (export/train.py "cpu"):
-# hidden 256 / 8 heads / ffn 1024, 2+2 layers, 3.5 M parameters (14 MB); the fusion graph costs a
-# few ms per turn on 2 cores next to MiniLM's ~14 ms at 128 tokens. Shipped trained default weights
-# carry their own config (export/default_weights), which wins.
-DEFAULT_FUSION = dict(variant="masked", hidden=256, heads=8, ffn=1024, vision_layers=2, cross_layers=2)
 # Paper size: RoBERTa-large shape (DESIGN.md section 2); vocabulary = the MELD BPE's size.
 PAPER_TEXT = dict(num_hidden_layers=24, hidden_size=1024, num_attention_heads=16, intermediate_size=4096,
                   max_position_embeddings=514, pad_token_id=1, bos_token_id=0, eos_token_id=2,
@@ -362,9 +357,19 @@ def _face_encoder(opts: ExportOptions) -> tuple[torch.nn.Module, bool, str]:
     return model.eval(), True, f"InceptionResnetV1 weights from {Path(opts.face_encoder_weights).name}"
 
 
+def default_fusion() -> dict[str, Any]:
+    """The untrained default bundle's fusion architecture: the CPU training preset's
+    (``PRESETS["cpu"]["model"]``, export/train_options.py), so it has the shape a trained default
+    has. Shipped trained default weights carry their own config (export/default_weights), which wins."""
+    from .train_options import PRESETS, architecture
+
+    return architecture(PRESETS["cpu"]["model"])
+
+
 def _default_source(opts: ExportOptions) -> _Source:
     from transformers import AutoModel
 
+    from .train_options import describe_sizes
     from .vl2e import VL2E, VL2EConfig
 
     text_dir = minilm_dir()
@@ -381,11 +386,13 @@ def _default_source(opts: ExportOptions) -> _Source:
         return _Source(model, text_dir, trained, {r: source for r in (ROLE_TEXT, ROLE_FACE, ROLE_FUSION)},
                        opts.padding or ("dynamic" if model.config.variant == "masked" else "exact"),
                        f"Default bundle with the trained default weights {shipped.path.name}.",
+                       notes={ROLE_FUSION: f"sizes of the trained default weights {shipped.path.name} "
+                                           f"({describe_sizes(model.config)})"},
                        versions={DEFAULT_WEIGHTS_KEY: sha256_file(shipped.path)})
     text = AutoModel.from_pretrained(str(text_dir), local_files_only=True, attn_implementation="eager").eval()
     text.pooler = None  # VL2E uses all token states
     face, face_trained, face_src = _face_encoder(opts)
-    overrides = dict(DEFAULT_FUSION)
+    overrides = default_fusion()
     if opts.variant:
         overrides["variant"] = opts.variant
     cfg = VL2EConfig.for_text_encoder(text.config, **overrides)
@@ -399,7 +406,7 @@ def _default_source(opts: ExportOptions) -> _Source:
                     "fine-tuned on emotions)",
          ROLE_FACE: face_src, ROLE_FUSION: "random initialisation (xavier, seed 0): UNTRAINED"},
         padding, "Default bundle: real MTCNN and MiniLM weights, VL2E fusion head untrained.",
-        notes={ROLE_FUSION: "default-bundle sizes = the CPU training preset (hidden 256, 8 heads, ffn 1024)"})
+        notes={ROLE_FUSION: f"default-bundle sizes = the cpu training preset's ({describe_sizes(cfg)})"})
 
 
 def paper_text_config(vocab_size: int):

@@ -23,7 +23,7 @@ from ugotme.runtime.errors import UGotMeError
 from .vl2e import VL2EConfig
 
 __all__ = ["TrainError", "TrainOptions", "PRESETS", "options_for_preset", "MODEL_FIELDS", "TEXT_SIDE",
-           "architecture"]
+           "architecture", "describe_sizes"]
 
 # VL2EConfig fields a run takes from its text encoder and tokenizer, not from options.
 TEXT_SIDE: tuple[str, ...] = ("text_hidden", "pad_id", "text_encoder_config")
@@ -40,6 +40,12 @@ class TrainError(UGotMeError, ValueError):
 def architecture(cfg: VL2EConfig) -> dict[str, Any]:
     """The fields of ``cfg`` that options choose (``MODEL_FIELDS``), as keyword arguments."""
     return {name: getattr(cfg, name) for name in MODEL_FIELDS}
+
+
+def describe_sizes(cfg: VL2EConfig) -> str:
+    """'hidden 256, 8 heads, ffn 512, 2+2 layers': the fusion sizes of ``cfg`` in words."""
+    return (f"hidden {cfg.hidden}, {cfg.heads} heads, ffn {cfg.ffn}, "
+            f"{cfg.vision_layers}+{cfg.cross_layers} layers")
 
 
 def _model_name(option: str) -> str:

@@ -252,6 +252,27 @@ def test_resume_reads_flat_state_records(tmp_path):
         read_state(path, options_for_preset("cpu", meld_dir="m", text_encoder_dir="t", out="o", ffn=32))
 
 
+@needs_minilm
+def test_default_bundle_fusion_is_the_cpu_preset(monkeypatch, tmp_path):
+    """The untrained default bundle has the cpu preset's fusion sizes; the note says which, from the
+    config used (and the trained default's from its own config)."""
+    from ugotme.export import bundle_writer as bw
+    from ugotme.export.train_options import describe_sizes
+
+    cpu = PRESETS["cpu"]["model"]
+    shipped = bw.default_weights()
+    if shipped is not None:
+        src = bw._default_source(bw.ExportOptions(out=tmp_path / "b", default=True))
+        assert src.notes["fusion"].endswith(f"({describe_sizes(src.model.config)})")
+    monkeypatch.setattr(bw, "default_weights", lambda *a, **k: None)
+    src = bw._default_source(bw.ExportOptions(out=tmp_path / "b", default=True))
+    c = src.model.config
+    assert (c.variant, c.hidden, c.heads, c.ffn, c.vision_layers, c.cross_layers) == (
+        cpu.variant, cpu.hidden, cpu.heads, cpu.ffn, cpu.vision_layers, cpu.cross_layers)
+    assert src.notes["fusion"] == (f"default-bundle sizes = the cpu training preset's (hidden {cpu.hidden}, "
+                                   f"{cpu.heads} heads, ffn {cpu.ffn}, {cpu.vision_layers}+{cpu.cross_layers} layers)")
+
+
 @pytest.mark.slow
 def test_resume_refuses_other_options(runs):
     tmp = runs["tmp"]
