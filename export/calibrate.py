@@ -105,7 +105,9 @@ def calibrate_checkpoint(checkpoint: Path, meld_dir: Path, out: Path, batch_size
 
     from . import meld
     from .checkpoint import load_checkpoint, save_checkpoint
-    from .train import TrainError, TrainOptions, _Runner, build_examples, example_logits, text_config_for
+    from .train_data import build_examples, text_config_for
+    from .train_options import TrainError, TrainOptions
+    from .train_runner import Runner, example_logits
 
     torch.set_num_threads(max(1, threads))
     loaded = load_checkpoint(Path(checkpoint), fmt="ugotme")
@@ -115,18 +117,18 @@ def calibrate_checkpoint(checkpoint: Path, meld_dir: Path, out: Path, batch_size
     options = dict((extra.get("training") or {}).get("options") or {})
     if not options:
         raise TrainError(f"{checkpoint}: no training options recorded (not written by `ugotme train`)")
-    names = {f.name for f in dataclasses.fields(TrainOptions)}
-    opts = TrainOptions(**{k: v for k, v in options.items() if k in names})
+    opts = TrainOptions.from_dict(options)
     model = loaded.model.eval()
     with tempfile.TemporaryDirectory() as work:
-        text_cfg, tokenizer = text_config_for(Path(opts.text_encoder_dir), Path(work), max_tokens=opts.max_tokens,
+        text_cfg, tokenizer = text_config_for(Path(opts.text_encoder_dir), Path(work),
+                                              max_tokens=opts.model.text_max_tokens,
                                               hidden_size=model.config.text_hidden,
                                               context_turns=opts.context_turns)
     dialogues = meld.read_split(Path(meld_dir), "dev")
     if opts.limit_dialogues > 0:  # as the run was trained (tests, smoke runs)
         dialogues = dialogues[:opts.limit_dialogues]
     examples = build_examples(dialogues, tokenizer, text_cfg)
-    runner = _Runner(model, dataclasses.replace(opts, faces_dir="", bf16=False), None, examples, None)
+    runner = Runner(model, dataclasses.replace(opts, faces_dir="", bf16=False), None, examples, None)
     logits = example_logits(runner, batch_size)
     gold = np.array([e.label for e in examples])
     fit = fit_class_bias(logits, gold)

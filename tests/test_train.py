@@ -15,10 +15,11 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
 from ugotme.export import meld  # noqa: E402
-from ugotme.export.train import (PRESETS, Example, TextStateCache, TrainError, _additive_mask,  # noqa: E402
-                                 _cosine_with_warmup, _pad_ids, build_examples, encoder_layers,
-                                 load_text_encoder, options_for_preset, state_path, text_config_for,
-                                 train)
+from ugotme.export.train import (PRESETS, Example, TrainError, TrainOptions, build_examples,  # noqa: E402
+                                 cosine_with_warmup, load_text_encoder, options_for_preset, state_path,
+                                 text_config_for, train)
+from ugotme.export.train_data import TextStateCache, encoder_layers, pad_ids  # noqa: E402
+from ugotme.export.train_runner import additive_mask  # noqa: E402
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"
 needs_meld = pytest.mark.skipif(not (MELD_DIR / "train_sent_emo.csv").is_file(), reason="MELD csv absent")
@@ -53,8 +54,8 @@ def test_presets_hold_the_paper_recipe():
     p = PRESETS["paper"]
     assert (p["lr"], p["lr_new"], p["weight_decay"], p["batch_size"], p["accumulation"], p["epochs"],
             p["warmup"], p["grad_clip"], p["train_text_layers"]) == (4e-7, 4e-7, 0.05, 16, 2, 20, 0.02, 10.0, -1)
-    assert (p["variant"], p["padding"], p["hidden"], p["max_tokens"], p["max_frames"]) == (
-        "reference", "exact", 768, 256, 100)
+    assert (p["model"].variant, p["padding"], p["model"].hidden, p["model"].text_max_tokens,
+            p["model"].max_frames) == ("reference", "exact", 768, 256, 100)
     with pytest.raises(TrainError, match="padding"):
         options_for_preset("paper", meld_dir="m", text_encoder_dir="t", out="o", padding="dynamic")
     with pytest.raises(TrainError):
@@ -62,7 +63,7 @@ def test_presets_hold_the_paper_recipe():
 
 
 def test_cosine_schedule_with_warmup():
-    f = _cosine_with_warmup(100, 10)
+    f = cosine_with_warmup(100, 10)
     assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
     assert f(10) == pytest.approx(1.0) and f(55) == pytest.approx(0.5) and f(100) == pytest.approx(0.0)
 
@@ -92,8 +93,8 @@ def test_cached_bottom_plus_top_layers_equals_full_encoder():
     with torch.no_grad():
         h = states
         for layer in list(encoder_layers(enc))[4:]:
-            h = layer(h, _additive_mask(mask, h.dtype))
-        ids, m2 = _pad_ids([e.ids for e in ex], 0, None)
+            h = layer(h, additive_mask(mask, h.dtype))
+        ids, m2 = pad_ids([e.ids for e in ex], 0, None)
         ref = enc(input_ids=ids, attention_mask=m2).last_hidden_state
     real = mask.bool()
     assert torch.equal(mask, m2)
@@ -167,27 +168,34 @@ def test_checkpoint_averaging_is_the_mean_of_the_last_epochs(runs):
 
 
 def test_averaging_sums_round_trip_and_restore(tmp_path):
-    from ugotme.export.train import _Averaging
+    from ugotme.export.train_state import Averaging
 
     lin = torch.nn.Linear(3, 2)
     params = dict(lin.named_parameters())
     snaps = []
-    avg = _Averaging()
+    avg = Averaging()
     for epoch, scale in ((4, 1.0), (5, 3.0)):
         with torch.no_grad():
             lin.weight.fill_(scale)
             lin.bias.fill_(-scale)
         snaps.append({k: v.detach().clone() for k, v in params.items()})
         avg.add(epoch, params)
-    torch.save({"average": avg.to_state()}, tmp_path / "state.pt")  # as _write_state stores it
-    back = _Averaging.from_state(torch.load(tmp_path / "state.pt", weights_only=True))
+    torch.save({"average": avg.to_state()}, tmp_path / "state.pt")  # as write_state stores it
+    back = Averaging.from_state(torch.load(tmp_path / "state.pt", weights_only=True))
     assert back.epochs == [4, 5] and back.record is None
     torch.testing.assert_close(back.mean("weight"), torch.full((2, 3), 2.0))
-    back._final = {k: v.detach().clone() for k, v in params.items()}
-    back.load_mean(params)
-    assert float(lin.bias.detach()[0]) == -2.0
-    back.restore(params)
+    with back.mean_loaded(params):
+        assert float(lin.bias.detach()[0]) == -2.0
+        torch.testing.assert_close(lin.weight.detach(), torch.full((2, 3), 2.0))
     torch.testing.assert_close(lin.weight.detach(), snaps[-1]["weight"])
+    # the live weights come back when the block fails too; a parameter without a sum is refused
+    with pytest.raises(RuntimeError, match="inside"):
+        with back.mean_loaded(params):
+            raise RuntimeError("inside")
+    torch.testing.assert_close(lin.bias.detach(), snaps[-1]["bias"])
+    with pytest.raises(TrainError, match="no sum"):
+        with back.mean_loaded({"other": torch.nn.Parameter(torch.zeros(1))}):
+            pass
 
 
 def test_average_last_options():
@@ -199,6 +207,70 @@ def test_average_last_options():
     assert options_for_preset("paper", **base).averaged_epochs == 0
     with pytest.raises(TrainError, match="average_last"):
         options_for_preset("cpu", average_last=1, **base)
+
+
+def test_options_hold_the_architecture_once():
+    """Size flags change the preset's VL2EConfig; records round-trip, and flat records of runs
+    from before TrainOptions.model read into it (options newer than a record: their defaults)."""
+    from ugotme.export.train_options import MODEL_FIELDS
+    from ugotme.export.vl2e import VL2EConfig
+
+    base = dict(meld_dir="m", text_encoder_dir="t", out="o")
+    cpu = options_for_preset("cpu", **base)
+    assert isinstance(cpu.model, VL2EConfig) and cpu.model == PRESETS["cpu"]["model"]
+    assert (cpu.model.variant, cpu.model.hidden, cpu.model.heads, cpu.model.ffn) == ("masked", 256, 8, 512)
+    assert not any(hasattr(cpu, name) for name in ("hidden", "heads", "ffn", "variant", "max_tokens"))
+    tiny = options_for_preset("cpu", hidden=16, heads=2, ffn=32, max_tokens=64, variant=None, **base)
+    assert (tiny.model.hidden, tiny.model.heads, tiny.model.ffn, tiny.model.text_max_tokens,
+            tiny.model.variant) == (16, 2, 32, 64, "masked")
+    with pytest.raises(TrainError, match="multiple of heads"):
+        options_for_preset("cpu", hidden=10, heads=3, **base)
+    record = tiny.to_dict()
+    assert set(record["model"]) == set(MODEL_FIELDS) and "text_encoder_config" not in record["model"]
+    assert TrainOptions.from_dict(record) == tiny
+    flat = {k: v for k, v in record.items() if k != "model"} | {
+        "variant": "masked", "hidden": 16, "heads": 2, "ffn": 32, "vision_layers": 2, "cross_layers": 2,
+        "dropout": 0.1, "max_tokens": 64, "max_frames": 100, "retired_option": 1}
+    del flat["average_last"]
+    old = TrainOptions.from_dict(flat)
+    assert old.model == tiny.model and old.average_last == 0 and old.lr_new == tiny.lr_new
+
+
+def test_resume_reads_flat_state_records(tmp_path):
+    """A state file of a run from before TrainOptions.model (flat hidden/ffn/max_tokens options)."""
+    from ugotme.export.train_state import STATE_FORMAT, read_state
+
+    opts = options_for_preset("cpu", meld_dir="m", text_encoder_dir="t", out=str(tmp_path / "o.pt"), ffn=64)
+    record = opts.to_dict()
+    flat = {k: v for k, v in record.items() if k != "model"} | {
+        ("max_tokens" if k == "text_max_tokens" else k): v for k, v in record["model"].items()}
+    path = tmp_path / "old.state.pt"
+    torch.save({"format": STATE_FORMAT, "options": flat}, path)
+    assert read_state(path, opts)["options"] == flat
+    assert read_state(path, TrainOptions.from_dict(record | {"resume": True, "threads": 1}))
+    with pytest.raises(TrainError, match="model.ffn 64 -> 32"):
+        read_state(path, options_for_preset("cpu", meld_dir="m", text_encoder_dir="t", out="o", ffn=32))
+
+
+@needs_minilm
+def test_default_bundle_fusion_is_the_cpu_preset(monkeypatch, tmp_path):
+    """The untrained default bundle has the cpu preset's fusion sizes; the note says which, from the
+    config used (and the trained default's from its own config)."""
+    from ugotme.export import bundle_writer as bw
+    from ugotme.export.train_options import describe_sizes
+
+    cpu = PRESETS["cpu"]["model"]
+    shipped = bw.default_weights()
+    if shipped is not None:
+        src = bw._default_source(bw.ExportOptions(out=tmp_path / "b", default=True))
+        assert src.notes["fusion"].endswith(f"({describe_sizes(src.model.config)})")
+    monkeypatch.setattr(bw, "default_weights", lambda *a, **k: None)
+    src = bw._default_source(bw.ExportOptions(out=tmp_path / "b", default=True))
+    c = src.model.config
+    assert (c.variant, c.hidden, c.heads, c.ffn, c.vision_layers, c.cross_layers) == (
+        cpu.variant, cpu.hidden, cpu.heads, cpu.ffn, cpu.vision_layers, cpu.cross_layers)
+    assert src.notes["fusion"] == (f"default-bundle sizes = the cpu training preset's (hidden {cpu.hidden}, "
+                                   f"{cpu.heads} heads, ffn {cpu.ffn}, {cpu.vision_layers}+{cpu.cross_layers} layers)")
 
 
 @pytest.mark.slow
