@@ -24,7 +24,8 @@ stages together (docs/ARCHITECTURE.md has the diagram):
 A turn's frames are those with ``start <= timestamp <= end`` (``start = end - duration`` when start
 is None), sorted by timestamp whatever order they arrived in. No face in them: the turn is answered
 from text alone with a note; never black images. Bad input never breaks the engine: a refused frame
-raises FrameDecodeError from ``push_frame`` (counted), a corrupt JPEG is counted by the worker, an
+raises FrameDecodeError from ``push_frame`` (counted: over its byte or pixel limit, a JPEG judged by
+its header before any decode, a seq beyond 64 bits), a corrupt JPEG is counted by the worker, an
 invalid turn raises TurnError (counted) and changes nothing.
 """
 
@@ -94,7 +95,7 @@ class Engine:
                         "alone; the face encoder is not %s (use_faces='always' overrides)",
                         "loaded" if encoder is None else "run")
         max_frames = min(options.max_frames or m.face.max_frames, m.fusion.max_frames)
-        self._ring = FrameRing(options.ring_capacity, options.max_frame_bytes)
+        self._ring = FrameRing(options.ring_capacity, options.max_frame_bytes, options.max_frame_pixels)
         # Faces that the fusion will not see are detected and counted but never encoded.
         self._store = FrameStore(self._ring, self._detector, self._pre, encoder, self._track_options,
                                  NeutralNormaliser(m.face), encode=self._faces_into_fusion,
@@ -269,7 +270,7 @@ class Engine:
         self._check_open()
         if not isinstance(person_id, str) or not person_id:
             raise ValueError("person_id must be a non-empty string")
-        frame = decode_frame(image, fmt, width, height)
+        frame = decode_frame(image, fmt, width, height, self.options.max_frame_pixels)
         with self._turn_lock:
             with self._worker.paused() as pause:
                 pause.wait()

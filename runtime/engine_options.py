@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Literal, Optional
 
 from .bundle import BundleOptions
+from .jpeg import DEFAULT_MAX_PIXELS
 from .manifest import ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET, ROLE_RNET, ROLE_TEXT, Manifest
 from .ring_buffer import DEFAULT_CAPACITY, DEFAULT_MAX_FRAME_BYTES
 from .sessions import SessionOptions
@@ -40,6 +41,7 @@ class EngineOptions:
     allow_spinning: bool = False  # onnxruntime spin-waiting (off: sessions share 2 cores)
     ring_capacity: int = DEFAULT_CAPACITY  # frames buffered (640 = 25.6 s at 25 FPS)
     max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES  # largest frame a ring slot holds
+    max_frame_pixels: int = DEFAULT_MAX_PIXELS  # largest frame in pixels, checked before decoding (JPEG: header)
     detect_max_side: Optional[int] = 640  # MTCNN runs on a copy shrunk to this side; None: full size
     frame_selection: FrameSelection = "first"  # the first max_frames face frames (as in training) or uniform
     max_frames: Optional[int] = None  # face frames per turn; None: the manifest's
@@ -68,6 +70,9 @@ class EngineOptions:
             allowed = typing.get_args(hints[name])
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} {getattr(self, name)!r} not in {allowed}")
+        if self.max_frame_bytes < 1 or self.max_frame_pixels < 1:
+            raise ValueError(f"max_frame_bytes and max_frame_pixels must be >= 1, got "
+                             f"{self.max_frame_bytes}, {self.max_frame_pixels}")
         if self.max_frames is not None and self.max_frames < 1:
             raise ValueError(f"max_frames must be >= 1, got {self.max_frames}")
         if isinstance(self.focus_every, bool) or not isinstance(self.focus_every, int) or self.focus_every < 0:

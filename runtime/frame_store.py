@@ -150,7 +150,7 @@ class FrameStore:
     def decode(self, ref: FrameRef) -> Optional[DecodedFrame]:
         """The frame's pixels, or None (undecodable: recorded and counted; overwritten: counted)."""
         try:
-            return decode_frame(self.ring.data(ref), ref.fmt, ref.width, ref.height)
+            return decode_frame(self.ring.data(ref), ref.fmt, ref.width, ref.height, self.ring.max_pixels)
         except FrameDecodeError as exc:
             if self.ring.is_current(ref):
                 log.debug("frame seq %d: %s", ref.seq, exc)

@@ -18,9 +18,11 @@ frames by acquisition timestamp and read them as zero-copy ``memoryview`` slices
   must be discarded.
 * Timestamps need not arrive in order: frames are stored as they come and :meth:`window` selects
   by timestamp and returns them sorted by (timestamp, index). Out-of-order pushes are counted.
-* A frame larger than ``max_bytes_per_slot`` (or empty, or with a non-finite timestamp, or a raw
-  frame whose size is not width * height * 3) is refused with FrameDecodeError and counted, never
-  silently truncated; nothing already buffered is touched.
+* A frame larger than ``max_bytes_per_slot`` (or empty, or with a non-finite timestamp, a ``seq``
+  outside 0..2**63-1, a side over ``jpeg.MAX_SIDE`` or more than ``max_pixels`` pixels (a JPEG's
+  size is read from its header, nothing is decoded here), or a raw frame whose size is not
+  width * height * 3) is refused with FrameDecodeError and counted, never silently truncated;
+  nothing already buffered is touched.
 """
 
 from __future__ import annotations
@@ -35,12 +37,14 @@ from typing import Optional, Union
 import numpy as np
 
 from .errors import FrameDecodeError
-from .jpeg import FRAME_FORMATS, RAW_FORMATS, normalise_format
+from .jpeg import (DEFAULT_MAX_PIXELS, FRAME_FORMATS, RAW_FORMATS, check_frame_size, jpeg_size,
+                   normalise_format)
 
 log = logging.getLogger(__name__)
 
 DEFAULT_CAPACITY = 640  # 25.6 s at 25 FPS
 DEFAULT_MAX_FRAME_BYTES = 1 << 20  # 1 MiB: a 1280x720 JPEG is ~100-250 KB; raw frames need more
+SEQ_MAX = 2**63 - 1  # sequence numbers are stored as int64
 
 Buffer = Union[bytes, bytearray, memoryview, np.ndarray]
 
@@ -65,11 +69,14 @@ class FrameRing:
     """Fixed-capacity ring of encoded (or raw) frames; thread-safe for one writer and many readers."""
 
     def __init__(self, capacity: int = DEFAULT_CAPACITY,
-                 max_bytes_per_slot: int = DEFAULT_MAX_FRAME_BYTES) -> None:
-        if capacity < 1 or max_bytes_per_slot < 1:
-            raise ValueError(f"capacity {capacity} and max_bytes_per_slot {max_bytes_per_slot} must be >= 1")
+                 max_bytes_per_slot: int = DEFAULT_MAX_FRAME_BYTES,
+                 max_pixels: int = DEFAULT_MAX_PIXELS) -> None:
+        if capacity < 1 or max_bytes_per_slot < 1 or max_pixels < 1:
+            raise ValueError(f"capacity {capacity}, max_bytes_per_slot {max_bytes_per_slot} and "
+                             f"max_pixels {max_pixels} must be >= 1")
         self.capacity = int(capacity)
         self.max_bytes_per_slot = int(max_bytes_per_slot)
+        self.max_pixels = int(max_pixels)  # readers decode with the same limit
         self._mmap = mmap.mmap(-1, self.capacity * self.max_bytes_per_slot)
         if hasattr(mmap, "MADV_NOHUGEPAGE"):  # keep residency to the pages frames really touch
             self._mmap.madvise(mmap.MADV_NOHUGEPAGE)
@@ -124,11 +131,25 @@ class FrameRing:
                 timestamp = math.nan
             if not math.isfinite(timestamp):
                 raise FrameDecodeError(f"frame timestamp {timestamp!r} is not a finite number")
+            if isinstance(seq, bool) or not isinstance(seq, (int, np.integer)) or not 0 <= seq <= SEQ_MAX:
+                raise FrameDecodeError(f"frame seq must be an integer in 0..{SEQ_MAX}")
             fmt_name = FRAME_FORMATS[code]
             if fmt_name in RAW_FORMATS:
-                if not width or not height or width * height * 3 != n:
-                    raise FrameDecodeError(
-                        f"{fmt_name} frame of {width}x{height} needs width*height*3 bytes, got {n}")
+                if width is None or height is None:
+                    raise FrameDecodeError(f"{fmt_name} frames need width and height")
+                w, h = check_frame_size(width, height, self.max_pixels)
+                if w * h * 3 != n:
+                    raise FrameDecodeError(f"{fmt_name} frame of {w}x{h} needs width*height*3 = "
+                                           f"{w * h * 3} bytes, got {n}")
+            else:  # JPEG: a given width/height is checked against the image when it is decoded
+                check_frame_size(1 if width is None else width, 1 if height is None else height,
+                                 self.max_pixels)
+                try:
+                    size = jpeg_size(mv)
+                except FrameDecodeError:
+                    pass  # corrupt: stored, then found and counted by the decoder like any corrupt JPEG
+                else:
+                    check_frame_size(*size, self.max_pixels)  # refused before anyone decodes it
         except FrameDecodeError:
             with self._cond:
                 self.refused += 1

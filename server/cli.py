@@ -8,6 +8,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from ..runtime.errors import UGotMeError
+from ..runtime.jpeg import DEFAULT_MAX_PIXELS, MAX_SIDE
+from ..runtime.ring_buffer import DEFAULT_MAX_FRAME_BYTES
 from . import protocol as P
 from .compat import CLOCKS
 from .server import (COMPAT_CHOICES, COMPAT_FRAME_PORT, COMPAT_TURN_PORT, DEFAULT_FRAME_PORT,
@@ -18,9 +20,13 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class ServeOptions:
+    """What `ugotme serve` runs: the bundle, the sockets, and the engine's frame limits."""
+
     bundle: Path
     server: ServerOptions = field(default_factory=ServerOptions)
     precision: str = "auto"
+    max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES  # one frame's payload (a ring slot)
+    max_frame_pixels: int = DEFAULT_MAX_PIXELS  # one frame's size once decoded
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -52,6 +58,12 @@ def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") 
                    help="auto: int8 where the bundle kept it (passed its accuracy gate), else fp32")
     p.add_argument("--max-message-mb", type=float, default=P.MAX_MESSAGE_BYTES / 2**20,
                    help="largest message accepted (a raw 1280x720 frame is 2.7 MB)")
+    p.add_argument("--max-frame-mb", type=float, default=DEFAULT_MAX_FRAME_BYTES / 2**20,
+                   help="largest frame payload stored (bad_frame beyond it); the frame ring reserves 640 "
+                        "of these, resident only as frames fill them: a raw 1280x720 frame needs 2.7")
+    p.add_argument("--max-frame-pixels", type=int, default=DEFAULT_MAX_PIXELS,
+                   help=f"largest frame in pixels (each side is at most {MAX_SIDE} too), checked before "
+                        "decoding (a JPEG's from its header): bounds the memory one decode takes (x3 bytes)")
     p.add_argument("--frame-hwm", type=int, default=50,
                    help="frames queued at the receiver before the robot's sends are refused (counted)")
     p.set_defaults(func=_serve)
@@ -60,7 +72,11 @@ def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") 
 def serve_options(args: argparse.Namespace) -> ServeOptions:
     if args.compat and not args.robot:
         raise ValueError("--compat humanoidvle needs --robot HOST")
-    return ServeOptions(bundle=args.bundle, precision=args.precision, server=ServerOptions(
+    if args.max_frame_mb <= 0 or args.max_frame_pixels < 1:
+        raise ValueError("--max-frame-mb and --max-frame-pixels must be positive")
+    return ServeOptions(bundle=args.bundle, precision=args.precision,
+                        max_frame_bytes=int(args.max_frame_mb * 2**20), max_frame_pixels=args.max_frame_pixels,
+                        server=ServerOptions(
         host=args.host, frame_port=args.frame_port, turn_port=args.turn_port, compat=args.compat,
         robot_host=args.robot or "127.0.0.1", robot_frame_port=args.robot_frame_port,
         robot_turn_port=args.robot_turn_port, compat_clock=args.compat_clock, curve_dir=args.curve_dir,
@@ -77,7 +93,9 @@ def _serve(args: argparse.Namespace) -> int:
     from ..runtime.engine import Engine, EngineOptions  # noqa: PLC0415 (onnxruntime only when serving)
 
     try:
-        engine = Engine.from_bundle(opts.bundle, EngineOptions(precision=opts.precision))
+        engine = Engine.from_bundle(opts.bundle, EngineOptions(precision=opts.precision,
+                                                               max_frame_bytes=opts.max_frame_bytes,
+                                                               max_frame_pixels=opts.max_frame_pixels))
     except UGotMeError as exc:
         log.error("cannot open bundle %s: %s", opts.bundle, exc)
         return 2

@@ -118,6 +118,29 @@ def test_bad_turns_are_errors_and_change_nothing(stub_bundle):
         check_answer(huge, text_only=True)
 
 
+def test_frame_limits_are_checked_before_decoding(stub_bundle):
+    """seq must fit 64 bits; each side <= 16384 and at most max_frame_pixels, for raw frames from
+    the header and for JPEG from its frame header, before anything is decoded."""
+    wide = cv2.imencode(".jpg", np.zeros((16, 16385, 3), np.uint8))[1].tobytes()
+    small = cv2.imencode(".jpg", np.zeros((100, 200, 3), np.uint8))[1].tobytes()
+    with Engine.from_bundle(stub_bundle, opts(max_frame_pixels=200 * 100, max_frame_bytes=1 << 16)) as eng:
+        for seq in (2**63, 2**64, -1):
+            with pytest.raises(FrameDecodeError, match="seq"):
+                eng.push_frame(small, 0.0, seq)
+        with pytest.raises(FrameDecodeError, match="16384"):
+            eng.push_frame(wide, 0.0, 1)
+        eng.push_frame(small, 0.0, 2)  # 20,000 pixels: at the limit
+        with pytest.raises(FrameDecodeError, match="pixels"):
+            eng.push_frame(cv2.imencode(".jpg", np.zeros((101, 200, 3), np.uint8))[1].tobytes(), 0.0, 3)
+        with pytest.raises(FrameDecodeError, match="pixels"):
+            eng.push_frame(bytes(101 * 200 * 3), 0.0, 4, fmt="bgr8", width=200, height=101)
+        with pytest.raises(FrameDecodeError, match="16384"):
+            eng.push_frame(small, 0.0, 5, width=2**64, height=100)
+        assert eng.wait_idle()
+        s = eng.stats()
+        assert s.frames_refused == 7 and s.frames_decoded == 1 and s.decode_errors == 0
+
+
 def test_bad_frames_are_counted_and_nothing_buffered_is_lost(stub_bundle, blank_jpeg):
     with Engine.from_bundle(stub_bundle, opts(max_frame_bytes=len(blank_jpeg) + 100)) as eng:
         for i in range(3):

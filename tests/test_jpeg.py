@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from ugotme.runtime.errors import FrameDecodeError
-from ugotme.runtime.jpeg import (BGR, FORMAT_BGR8, FORMAT_JPEG, FORMAT_RGB8, RGB, channel_order_of,
-                                 decode_frame, normalise_format, to_rgb)
+from ugotme.runtime import jpeg as J
+from ugotme.runtime.jpeg import (BGR, DEFAULT_MAX_PIXELS, FORMAT_BGR8, FORMAT_JPEG, FORMAT_RGB8, MAX_SIDE, RGB,
+                                 channel_order_of, decode_frame, jpeg_size, normalise_format, to_rgb)
 
 
 @pytest.fixture(scope="module")
@@ -125,3 +126,54 @@ def test_errors_never_return_none(jpeg_bytes):
     # a FrameDecodeError is also a ValueError, so generic callers can catch it
     with pytest.raises(ValueError):
         decode_frame(jpeg_bytes[:100], "jpeg")
+
+
+def _header_only(width: int, height: int, marker: int = 0xC0) -> bytes:
+    """SOI, a JFIF APP0, a frame header claiming width x height, EOI: no image data at all."""
+    app0 = b"\xff\xe0\x00\x10JFIF\x00\x01\x01\x00\x00\x01\x00\x01\x00\x00"
+    sof = bytes([0xFF, marker, 0x00, 0x11, 8]) + height.to_bytes(2, "big") + width.to_bytes(2, "big") \
+        + b"\x03\x01\x22\x00\x02\x11\x01\x03\x11\x01"
+    return b"\xff\xd8" + app0 + sof + b"\xff\xd9"
+
+
+def test_jpeg_size_reads_the_frame_header(jpeg_bytes):
+    assert jpeg_size(jpeg_bytes) == (512, 512)
+    assert jpeg_size(memoryview(jpeg_bytes)) == (512, 512)
+    progressive = cv2.imencode(".jpg", np.zeros((30, 70, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1]
+    assert jpeg_size(progressive.tobytes()) == (70, 30)
+    assert jpeg_size(_header_only(65535, 3, marker=0xC2)) == (65535, 3)
+    for bad in (b"", b"\xff\xd8", b"\xff\xd8\x00\x00", b"\xff\xd8\xff\xda\x00\x04", _header_only(0, 5),
+                _header_only(5, 5)[:-8], b"\xff\xd8\xff\xe0\xff\xff" + bytes(10)):
+        with pytest.raises(FrameDecodeError):
+            jpeg_size(bad)
+
+
+def test_size_limits_hold_before_decoding(monkeypatch):
+    """Each side <= MAX_SIDE and at most max_pixels for every format; a JPEG claiming more is refused
+    from its header, without cv2.imdecode ever running (a decompression bomb is never decoded)."""
+    wide = cv2.imencode(".jpg", np.zeros((16, MAX_SIDE + 1, 3), np.uint8))[1].tobytes()
+    tall = cv2.imencode(".jpg", np.zeros((MAX_SIDE + 1, 16, 3), np.uint8))[1].tobytes()
+    calls = []
+    real = cv2.imdecode
+    monkeypatch.setattr(J.cv2, "imdecode", lambda *a: calls.append(1) or real(*a))
+    for data in (wide, tall, _header_only(65535, 65535), _header_only(MAX_SIDE, MAX_SIDE)):
+        with pytest.raises(FrameDecodeError, match="outside|exceeds"):
+            decode_frame(data, "jpeg")
+    assert calls == []
+    ok = cv2.imencode(".jpg", np.zeros((40, 50, 3), np.uint8))[1].tobytes()
+    with pytest.raises(FrameDecodeError, match="2000 pixels exceeds the limit of 1999"):
+        decode_frame(ok, "jpeg", max_pixels=1999)
+    assert calls == []
+    assert decode_frame(ok, "jpeg", max_pixels=2000).image.shape == (40, 50, 3) and calls == [1]
+    with pytest.raises(FrameDecodeError, match="exceeds"):
+        decode_frame(bytes(40 * 50 * 3), "bgr8", width=50, height=40, max_pixels=1999)
+    with pytest.raises(FrameDecodeError, match="outside"):
+        decode_frame(bytes(3 * (MAX_SIDE + 1)), "rgb8", width=MAX_SIDE + 1, height=1)
+    assert DEFAULT_MAX_PIXELS == 8192 * 8192
+
+
+def test_an_8192_square_jpeg_is_within_the_default_limits():
+    big = cv2.imencode(".jpg", np.zeros((8192, 8192, 3), np.uint8))[1].tobytes()
+    assert jpeg_size(big) == (8192, 8192)
+    frame = decode_frame(big, "jpeg")
+    assert frame.width == frame.height == 8192

@@ -35,6 +35,12 @@ def test_serve_options_from_flags(tmp_path: Path) -> None:
     assert opts.server.host == "127.0.0.1"
     with pytest.raises(ValueError, match="--robot"):
         serve_options(build_parser().parse_args(["serve", "--bundle", str(tmp_path), "--compat", "humanoidvle"]))
+    assert (opts.max_frame_bytes, opts.max_frame_pixels) == (1 << 20, 8192 * 8192)  # the documented defaults
+    sized = serve_options(build_parser().parse_args(["serve", "--bundle", str(tmp_path), "--max-frame-mb", "3",
+                                                     "--max-frame-pixels", "921600"]))
+    assert (sized.max_frame_bytes, sized.max_frame_pixels) == (3 << 20, 1280 * 720)
+    with pytest.raises(ValueError, match="positive"):
+        serve_options(build_parser().parse_args(["serve", "--bundle", str(tmp_path), "--max-frame-pixels", "0"]))
 
 
 def test_serve_refuses_a_missing_bundle(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
