@@ -26,7 +26,11 @@ is None), sorted by timestamp whatever order they arrived in. No face in them: t
 from text alone with a note; never black images. Bad input never breaks the engine: a refused frame
 raises FrameDecodeError from ``push_frame`` (counted: over its byte or pixel limit, a JPEG judged by
 its header before any decode, a seq beyond 64 bits), a corrupt JPEG is counted by the worker, an
-invalid turn raises TurnError (counted) and changes nothing.
+invalid turn raises TurnError (counted) and changes nothing. A turn's text and speaker are checked
+where they enter (``text_input.check_text``: no lone surrogates, no control characters but TAB, LF,
+CR) and a robot turn must render with the prompt template before it is stored, so nothing in the
+dialogue context can fail a later turn; a turn that fails for any reason (TurnError or an error
+inside inference) leaves the context as it was.
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ from .active_speaker import TrackOptions
 from .bundle import Bundle, open_bundle
 from .engine_options import EngineOptions, faces_fused
 from .engine_stats import EngineStats, TurnTally
-from .errors import TurnError, UGotMeError
+from .errors import TextInputError, TurnError, UGotMeError
 from .face_encoder import FaceEncoder
 from .face_preprocess import FacePreprocessor, NeutralNormaliser
 from .frame_store import FrameStore, NeutralFaceError
@@ -55,7 +59,8 @@ from .policy import ExpressionPolicy
 from .results import StageTimings, TurnResult
 from .ring_buffer import FrameRing
 from .speculation import Speculation
-from .text import Turn
+from .text import Turn, render
+from .text_input import check_text
 from .turn_faces import TurnFaceRequest, face_notes, turn_faces
 from .turn_path import TurnPath
 from .turn_window import finite_seconds, turn_window
@@ -194,7 +199,7 @@ class Engine:
         t0 = time.perf_counter()
         self._check_open()
         try:
-            turn = Turn(text, speaker, bool(from_robot))
+            turn = self._admit(text, speaker, from_robot)
             start, end = turn_window(start, end, duration)
         except TurnError:
             self._tally.add(turn_errors=1)
@@ -209,6 +214,21 @@ class Engine:
             except TurnError:  # e.g. the training prompt needs a speaker name the turn lacks
                 self._tally.add(turn_errors=1)
                 raise
+
+    def _admit(self, text: str, speaker: Optional[str], from_robot: bool) -> Turn:
+        """The turn as it may enter the dialogue context, or TurnError: well-formed text and
+        speaker (text_input), and it renders with the prompt template (the training prompt needs
+        a speaker name), so a stored turn never fails a later one."""
+        try:
+            if isinstance(text, str):
+                check_text(text, "turn text")
+            if isinstance(speaker, str):
+                check_text(speaker, "turn speaker")
+        except TextInputError as exc:
+            raise TurnError(str(exc)) from exc
+        turn = Turn(text, speaker, bool(from_robot))  # TurnError: not a string, empty
+        render(self._turns.template.turn, text=turn.text, speaker=turn.speaker)  # TurnError: speaker needed
+        return turn
 
     def _robot_turn(self, turn: Turn, turn_id: int, end: float, t0: float) -> TurnResult:
         self._turns.context.add(turn)

@@ -15,6 +15,10 @@ class FrameDecodeError(UGotMeError, ValueError):
     """Frame bytes could not be decoded (corrupt or truncated JPEG, wrong raw size, bad format)."""
 
 
+class TextInputError(UGotMeError, ValueError):
+    """Text from outside holds a lone surrogate or a refused control character (runtime/text_input.py)."""
+
+
 class TurnError(UGotMeError, ValueError):
     """A dialogue turn is invalid (empty or oversized text, bad timestamps)."""
 

@@ -118,6 +118,59 @@ def test_bad_turns_are_errors_and_change_nothing(stub_bundle):
         check_answer(huge, text_only=True)
 
 
+@pytest.mark.parametrize("text, speaker", [
+    ("Nice to meet you \udc80 too.", None),  # a lone surrogate (valid JSON escape, not a character)
+    ("\ud83d\ude00 split pair", None),  # two surrogates are not one character in a str
+    ("nul \x00 inside", None), ("escape \x1b[31m", None), ("c1 \x85", None),
+    ("fine", "Ann\udc80"), ("fine", "Ann\x07"),
+])
+def test_malformed_text_never_enters_the_context(stub_bundle, text, speaker):
+    """Refused where it enters (robot and human turns alike), so later turns are unaffected."""
+    with Engine.from_bundle(stub_bundle, opts()) as eng, Engine.from_bundle(stub_bundle, opts()) as fresh:
+        for from_robot in (True, False):
+            with pytest.raises(TurnError):
+                eng.on_turn(text, 0.0, 1.0, speaker=speaker, from_robot=from_robot)
+        assert eng.stats().turn_errors == 2 and eng.stats().turns == 0
+        ok = "tabs\tand\nnew lines are fine \U0001f600"
+        assert eng.on_turn(ok, 1.0, 2.0).probabilities == fresh.on_turn(ok, 1.0, 2.0).probabilities
+
+
+def test_a_failed_turn_leaves_the_context_as_it_was(stub_bundle):
+    """A failure inside inference (injected into the text encoder for one turn) changes nothing:
+    the next turn gets exactly the answer it gets on an engine that never saw the failed one."""
+    with Engine.from_bundle(stub_bundle, opts()) as eng, Engine.from_bundle(stub_bundle, opts()) as fresh:
+        for e in (eng, fresh):
+            e.on_turn("Hello, I am Ameca.", 0.0, 1.0, from_robot=True)
+        real = eng._turns.text.encode
+        calls = []
+
+        def failing_once(ids, mask):
+            calls.append(1)
+            if len(calls) == 1:
+                raise RuntimeError("injected text encoder failure")
+            return real(ids, mask)
+
+        eng._turns.text.encode = failing_once
+        with pytest.raises(RuntimeError, match="injected"):
+            eng.on_turn("this turn fails", 1.0, 2.0)
+        after = eng.on_turn("how are you?", 2.0, 3.0)
+        expected = fresh.on_turn("how are you?", 2.0, 3.0)
+        assert len(calls) == 2
+        assert after.probabilities == expected.probabilities and after.emotion == expected.emotion
+        check_answer(after, text_only=True)
+        assert [t.text for t in eng._turns.context.turns] == [t.text for t in fresh._turns.context.turns]
+
+
+def test_training_prompt_refuses_a_robot_turn_it_could_not_render(stub_bundle):
+    """The training prompt names speakers: a robot turn without one is refused when it arrives
+    (stored, it would fail every later turn)."""
+    with Engine.from_bundle(stub_bundle, opts(prompt="training")) as eng:
+        with pytest.raises(TurnError, match="speaker"):
+            eng.on_turn("Hello!", 0.0, 1.0, from_robot=True)
+        eng.on_turn("Hello!", 0.0, 1.0, from_robot=True, speaker="Ameca")
+        check_answer(eng.on_turn("hi there", 1.0, 2.0, speaker="Ann"), text_only=True)
+
+
 def test_frame_limits_are_checked_before_decoding(stub_bundle):
     """seq must fit 64 bits; each side <= 16384 and at most max_frame_pixels, for raw frames from
     the header and for JPEG from its frame header, before anything is decoded."""
