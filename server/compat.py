@@ -17,8 +17,9 @@ import time
 from dataclasses import dataclass
 from typing import Any, Optional, Sequence
 
-from ..runtime.errors import FrameDecodeError, TurnError
+from ..runtime.errors import FrameDecodeError, TextInputError, TurnError
 from ..runtime.jpeg import FORMAT_JPEG
+from ..runtime.text_input import check_text
 from . import protocol as P
 from .engine_api import EngineLike
 from .stats import ServerStats
@@ -47,7 +48,9 @@ class CompatRequest:
 
 
 def parse_request(body: Sequence[bytes], arrival: float) -> CompatRequest:
-    """``[task, utterance, ts_end, duration, from_ameca]`` -> CompatRequest; MessageError otherwise."""
+    """``[task, utterance, ts_end, duration, from_ameca]`` -> CompatRequest; MessageError otherwise.
+    Checked in this order: part count, UTF-8, utterance length, utterance characters (as the
+    native protocol's strings: runtime.text_input), the numbers."""
     if len(body) != REQUEST_PARTS:
         raise P.MessageError(P.ERR_BAD_PARTS, f"expected {REQUEST_PARTS} parts after the identity, "
                              f"got {len(body)}")
@@ -58,11 +61,15 @@ def parse_request(body: Sequence[bytes], arrival: float) -> CompatRequest:
     if len(utterance) > P.MAX_TEXT_CHARS:
         raise P.MessageError(P.ERR_OVERSIZED, f"utterance of {len(utterance)} chars")
     try:
+        check_text(utterance, "utterance")
+    except TextInputError as exc:
+        raise P.MessageError(P.ERR_BAD_FIELD, str(exc)) from exc
+    try:
         end, dur, robot = float(ts_end), float(duration), int(from_ameca)
     except ValueError as exc:
         raise P.MessageError(P.ERR_BAD_FIELD, f"ts_end/duration/from_ameca: {exc}") from exc
     if not (math.isfinite(end) and math.isfinite(dur)) or dur < 0:
-        raise P.MessageError(P.ERR_BAD_FIELD, f"ts_end {ts_end!r} / duration {duration!r}")
+        raise P.MessageError(P.ERR_BAD_FIELD, f"ts_end {ts_end[:32]!r} / duration {duration[:32]!r}")
     return CompatRequest(task, utterance, end, dur, robot > 0, arrival)
 
 
@@ -119,6 +126,10 @@ class CompatHandler:
         self._worker.submit(identity, lambda t0, r=req: self._run(r, t0), FAIL_REPLY, received)
         return None
 
+    def failure_reply(self, parts: Sequence[bytes]) -> list[bytes]:
+        """The reply to a request whose handling failed outside on_request's own guard."""
+        return list(parts[:1]) + FAIL_REPLY
+
     # --- jobs (turn worker thread) --------------------------------------------------------
     def _run(self, req: CompatRequest, received: float) -> list[bytes]:
         if req.utterance.strip() == RESET_UTTERANCE:
@@ -128,20 +139,25 @@ class CompatHandler:
             return SILENT_REPLY
         end = req.arrival if self._clock == "arrival" else req.ts_end
         if req.from_robot:
+            if not req.utterance.strip():  # refused now: kept, it would fail the next human turn
+                log.info("compat: empty robot sentence refused")
+                self._stats.error(P.ERR_BAD_TURN)
+                return FAIL_REPLY
             self._pending.append((req.utterance, end))
             return SILENT_REPLY
+        # The robot's pieces become one robot turn now, whatever happens next: taken first, so no
+        # failure can leave them behind, and a failure of theirs is not the human turn's.
+        pending, self._pending = self._pending, []
+        if pending:
+            self._robot_turn(" ".join(t for t, _ in pending), pending[-1][1])
         try:
-            if self._pending:
-                text = " ".join(t for t, _ in self._pending)
-                self._engine.on_turn(text, None, self._pending[-1][1], from_robot=True, duration=0.0)
-                self._pending.clear()
             result = self._engine.on_turn(req.utterance, None, end, duration=req.duration)
         except TurnError as exc:
             log.info("compat turn refused: %s", exc)
             self._stats.error(P.ERR_BAD_TURN)
             self._stats.turn_done(None, ok=False)
             return FAIL_REPLY
-        except Exception:  # noqa: BLE001 - keep serving; the robot gets the failure code
+        except Exception:  # noqa: BLE001 - a bug: keep serving; the robot gets the failure code
             log.exception("engine failed on a compat turn")
             self._stats.error(P.ERR_INTERNAL)
             self._stats.turn_done(None, ok=False)
@@ -151,3 +167,17 @@ class CompatHandler:
                  result.timings.total_ms)
         animation = result.expression if result.expression is not None else "None"
         return [CODE_SUCCESS, animation.encode("utf-8")]
+
+    def _robot_turn(self, text: str, end: float) -> None:
+        """The robot's joined sentence into the context. Refused (the engine's prompt may need a
+        speaker name this wire does not carry) or failing, it is dropped, counted and logged; the
+        human turn that follows is answered without it."""
+        try:
+            self._engine.on_turn(text, None, end, from_robot=True, duration=0.0)
+        except TurnError as exc:
+            log.warning("compat: the robot's sentence was refused (%s); answering the human turn "
+                        "without it", exc)
+            self._stats.error(P.ERR_BAD_TURN)
+        except Exception:  # noqa: BLE001 - a bug: counted and logged, the human turn still answered
+            log.exception("engine failed on the robot's sentence")
+            self._stats.error(P.ERR_INTERNAL)

@@ -1,6 +1,9 @@
 """Message handling of the native protocol (docs/PROTOCOL.md): frames from the PULL socket, and
 describe / stats / utterance_start (answered at once) and turn / reset (queued, answered in
-order) from the ROUTER."""
+order) from the ROUTER.
+
+Every request gets exactly one reply: a malformed one an ``error`` with its code, and an
+unexpected failure of ours (a bug) ``internal``, logged with its traceback and counted."""
 
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ from typing import Any, Callable, Optional, Sequence
 
 from ..runtime.errors import FrameDecodeError, TurnError
 from ..runtime.results import TurnResult
+from ..runtime.text_input import scrub
 from . import protocol as P
 from .engine_api import EngineLike
 from .stats import ServerStats
@@ -34,9 +38,9 @@ class NativeHandler:
     def on_frame(self, parts: Sequence[Any]) -> None:
         """One message from the frame socket: stored in the engine, or counted and dropped."""
         try:
-            msg = P.decode(parts, self._max)
-            if not isinstance(msg, P.Frame):
-                raise P.MessageError(P.ERR_UNKNOWN_TYPE, f"{msg.TYPE!r} sent to the frame port")
+            msg = P.decode(parts, self._max, accept=(P.Frame.TYPE,))
+            if not isinstance(msg, P.Frame):  # decode checked the type: only a bug gets here
+                raise TypeError(f"decode returned {msg.TYPE!r} on the frame port")
             self._engine.push_frame(msg.data, msg.stamp, msg.seq, msg.format, msg.width, msg.height)
         except P.MessageError as exc:
             self._stats.error(exc.code, frame=True)
@@ -55,18 +59,26 @@ class NativeHandler:
         received = time.monotonic()
         envelope, body = P.split_envelope(parts)
         try:
-            msg = P.decode(body, self._max)
+            msg = P.decode(body, self._max, accept=P.REQUEST_TYPES)
         except P.MessageError as exc:
             self._stats.error(exc.code)
             log.info("malformed request (%s): %s", exc.code, exc.detail)
-            return envelope + P.Error(exc.code, exc.detail, exc.request_id).to_frames()
+            return envelope + P.Error(exc.code, scrub(exc.detail), exc.request_id).to_frames()
+        except Exception as exc:  # noqa: BLE001 - a bug in the decoder: answer, keep serving
+            log.exception("decoding a request failed")
+            self._stats.error(P.ERR_INTERNAL)
+            return envelope + internal_error(exc, None)
         try:
             return self._dispatch(msg, envelope, received)
         except Exception as exc:  # noqa: BLE001 - e.g. engine.stats() failing: answer, keep serving
             log.exception("request %s failed", msg.TYPE)
             self._stats.error(P.ERR_INTERNAL)
-            return envelope + P.Error(P.ERR_INTERNAL, f"{type(exc).__name__}: {exc}",
-                                      getattr(msg, "id", None)).to_frames()
+            return envelope + internal_error(exc, getattr(msg, "id", None))
+
+    def failure_reply(self, parts: Sequence[bytes]) -> list[bytes]:
+        """The reply to a request whose handling failed outside on_request's own guard."""
+        envelope, _ = P.split_envelope(parts)
+        return envelope + P.Error(P.ERR_INTERNAL, "request handling failed").to_frames()
 
     def _dispatch(self, msg: P.Message, envelope: list[bytes], received: float) -> Optional[list[bytes]]:
         if isinstance(msg, P.Describe):
@@ -75,7 +87,7 @@ class NativeHandler:
             snap = self._stats.snapshot(self._engine.stats())
             return envelope + P.Stats(id=msg.id, **snap).to_frames()
         if isinstance(msg, P.Turn):
-            fallback = P.Error(P.ERR_INTERNAL, "turn failed", msg.id).to_frames()
+            fallback = P.Error(P.ERR_INTERNAL, "turn failed", msg.id).to_frames()  # a bug in the job
             self._worker.submit(envelope, lambda t0, m=msg: self._run_turn(m, t0), fallback, received)
             return None
         if isinstance(msg, P.UtteranceStart):
@@ -87,15 +99,13 @@ class NativeHandler:
                     begin(msg.stamp, person_id=msg.person_id)
                 except TurnError as exc:
                     self._stats.error(P.ERR_BAD_FIELD)
-                    return envelope + P.Error(P.ERR_BAD_FIELD, str(exc), msg.id).to_frames()
+                    return envelope + P.Error(P.ERR_BAD_FIELD, scrub(str(exc)), msg.id).to_frames()
             return envelope + P.UtteranceStarted(msg.id).to_frames()
         if isinstance(msg, P.Reset):
             fallback = P.Error(P.ERR_INTERNAL, "reset failed", msg.id).to_frames()
             self._worker.submit(envelope, lambda t0, m=msg: self._run_reset(m), fallback, received)
             return None
-        self._stats.error(P.ERR_UNKNOWN_TYPE)
-        return envelope + P.Error(P.ERR_UNKNOWN_TYPE, f"{msg.TYPE!r} is not a request",
-                                  getattr(msg, "id", None)).to_frames()
+        raise TypeError(f"no handler for the request type {msg.TYPE!r}")  # REQUEST_TYPES and this disagree
 
     # --- jobs (turn worker thread) --------------------------------------------------------
     def _run_turn(self, msg: P.Turn, received: float) -> list[bytes]:
@@ -110,12 +120,12 @@ class NativeHandler:
         except TurnError as exc:
             self._stats.error(P.ERR_BAD_TURN)
             self._stats.turn_done(None, ok=False)
-            return P.Error(P.ERR_BAD_TURN, str(exc), msg.id).to_frames()
-        except Exception as exc:  # noqa: BLE001 - keep serving; the peer is told
+            return P.Error(P.ERR_BAD_TURN, scrub(str(exc)), msg.id).to_frames()
+        except Exception as exc:  # noqa: BLE001 - a bug: keep serving; the peer is told
             log.exception("engine failed on turn %d", msg.id)
             self._stats.error(P.ERR_INTERNAL)
             self._stats.turn_done(None, ok=False)
-            return P.Error(P.ERR_INTERNAL, f"engine error: {type(exc).__name__}: {exc}", msg.id).to_frames()
+            return internal_error(exc, msg.id, "engine error: ")
         done = time.monotonic()
         server_ms = (done - received) * 1000.0
         self._stats.turn_done(None if msg.from_robot else server_ms)
@@ -125,6 +135,11 @@ class NativeHandler:
     def _run_reset(self, msg: P.Reset) -> list[bytes]:
         self._engine.reset()
         return P.ResetDone(msg.id).to_frames()
+
+
+def internal_error(exc: BaseException, request_id: Optional[int], prefix: str = "") -> list[bytes]:
+    """The ``internal`` error reply for an unexpected exception (its text made safe to send)."""
+    return P.Error(P.ERR_INTERNAL, scrub(f"{prefix}{type(exc).__name__}: {exc}"), request_id).to_frames()
 
 
 def reply_from_result(turn_id: int, result: TurnResult, queue_ms: float,

@@ -7,26 +7,34 @@ first; only ``frame`` messages carry a second, binary part (the image bytes). No
 
 Decoding is strict and never trusts the peer: every failure is a :class:`MessageError` (a
 ``ProtocolError``) carrying one of the ``ERR_*`` codes, so the server can answer with an
-``error`` reply naming it and keep serving.
+``error`` reply naming it and keep serving. Checks run in the documented order (size, encoding,
+JSON, version, type, part count, then the keys in field order, then value ranges); a key is
+optional on the wire exactly when its field is ``Optional`` (absent or null means None); the
+Python defaults of other fields are for writers only. Integers must fit in a signed 64-bit
+integer; strings must be well-formed Unicode without control characters other than TAB, LF, CR
+(``runtime.text_input``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Optional, Sequence, Union
+from typing import Any, ClassVar, Collection, Optional, Sequence, Union
 
-from ..runtime.errors import ProtocolError
+from ..runtime.errors import ProtocolError, TextInputError
 from ..runtime.jpeg import FORMAT_JPEG, FRAME_FORMATS, MAX_SIDE, RAW_FORMATS
+from ..runtime.text_input import check_text
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 8 * 1024 * 1024  # one message, all parts (a 1280x720 bgr8 frame is 2.7 MiB)
 MAX_HEADER_BYTES = 64 * 1024
 MAX_TEXT_CHARS = 4096  # one utterance
+INT_MIN, INT_MAX = -(2**63), 2**63 - 1  # every integer on the wire fits a signed 64-bit integer
 # libzmq's own per-part limit (zmq.MAXMSGSIZE), as a multiple of the message limit: larger parts
 # make libzmq drop the connection before we see them, so it sits above the limit we check and
 # answer ourselves (`oversized`).
@@ -90,14 +98,20 @@ class Message:
     @classmethod
     def from_frames(cls, parts: Sequence[Any], max_bytes: int = MAX_MESSAGE_BYTES) -> "Message":
         """Decode ``parts`` (bytes, memoryviews or zmq.Frame) into an instance of ``cls``."""
-        msg = decode(parts, max_bytes)
-        if not isinstance(msg, cls):
-            raise MessageError(ERR_UNKNOWN_TYPE, f"expected {cls.TYPE!r}, got {msg.TYPE!r}",
-                               getattr(msg, "id", None))
+        msg = decode(parts, max_bytes, accept=(cls.TYPE,))
+        if not isinstance(msg, cls):  # decode checked the type: only a bug gets here
+            raise TypeError(f"decode returned {type(msg).__name__} for {cls.__name__}")
         return msg
 
     def validate(self) -> None:
         """Range checks beyond types (override); raise MessageError(ERR_BAD_FIELD, ...)."""
+
+
+def _check_id(msg: Message) -> None:
+    """Request ids are integers >= 0 (echoed in the reply)."""
+    rid = getattr(msg, "id")
+    if rid < 0:
+        raise MessageError(ERR_BAD_FIELD, f"{msg.TYPE}.id {rid} < 0")
 
 
 @dataclass
@@ -121,7 +135,7 @@ class Frame(Message):
 
     def validate(self) -> None:
         if self.seq < 0:
-            raise MessageError(ERR_BAD_FIELD, f"seq {self.seq} < 0")
+            raise MessageError(ERR_BAD_FIELD, f"frame.seq {self.seq} < 0")
         if self.format not in FRAME_FORMATS:
             raise MessageError(ERR_BAD_FRAME, f"format {self.format!r} not in {FRAME_FORMATS}")
         for name in ("width", "height"):
@@ -145,6 +159,9 @@ class Describe(Message):
 
     TYPE: ClassVar[str] = "describe"
     id: int = 0
+
+    def validate(self) -> None:
+        _check_id(self)
 
 
 @dataclass
@@ -183,13 +200,12 @@ class Turn(Message):
     person_id: Optional[str] = None
 
     def validate(self) -> None:
-        if self.id < 0:
-            raise MessageError(ERR_BAD_FIELD, f"id {self.id} < 0")
+        _check_id(self)
         if len(self.text) > MAX_TEXT_CHARS:
             raise MessageError(ERR_OVERSIZED, f"text of {len(self.text)} chars > {MAX_TEXT_CHARS}",
                                self.id)
         if self.duration is not None and self.duration < 0:
-            raise MessageError(ERR_BAD_FIELD, f"duration {self.duration} < 0", self.id)
+            raise MessageError(ERR_BAD_FIELD, f"turn.duration {self.duration} < 0", self.id)
 
 
 @dataclass
@@ -230,8 +246,7 @@ class UtteranceStart(Message):
     person_id: Optional[str] = None
 
     def validate(self) -> None:
-        if self.id < 0:
-            raise MessageError(ERR_BAD_FIELD, f"id {self.id} < 0")
+        _check_id(self)
 
 
 @dataclass
@@ -247,6 +262,9 @@ class Reset(Message):
     TYPE: ClassVar[str] = "reset"
     id: int = 0
 
+    def validate(self) -> None:
+        _check_id(self)
+
 
 @dataclass
 class ResetDone(Message):
@@ -260,6 +278,9 @@ class StatsRequest(Message):
 
     TYPE: ClassVar[str] = "stats"
     id: int = 0
+
+    def validate(self) -> None:
+        _check_id(self)
 
 
 @dataclass
@@ -317,8 +338,21 @@ def _reject_constant(name: str) -> Any:
 
 
 def _readable_id(head: dict[str, Any]) -> Optional[int]:
+    """The header's ``id`` when it is a valid one (an integer in 0..INT_MAX), else None."""
     rid = head.get("id")
-    return rid if type(rid) is int else None
+    return rid if type(rid) is int and 0 <= rid <= INT_MAX else None
+
+
+def _show(value: Any) -> str:
+    """A short, safe description of a peer's value for an error message (never its full repr:
+    it may be huge, deeply nested or hold characters a reply cannot carry)."""
+    if value is None or isinstance(value, (bool, float)):
+        return repr(value)
+    if isinstance(value, int):
+        return repr(value) if abs(value) < 10**20 else f"an integer of {value.bit_length()} bits"
+    if isinstance(value, str):
+        return repr(value[:32]) + ("..." if len(value) > 32 else "")  # repr escapes what JSON cannot carry
+    return f"a JSON {'array' if isinstance(value, list) else 'object'}"
 
 
 def parse_header(part: Any) -> dict[str, Any]:
@@ -339,19 +373,37 @@ def parse_header(part: Any) -> dict[str, Any]:
     rid = _readable_id(head)
     version = head.get("v")
     if type(version) is not int:
-        raise MessageError(ERR_BAD_VERSION, f"header field 'v' must be an integer, got {version!r}", rid)
+        raise MessageError(ERR_BAD_VERSION, f"header field 'v' must be an integer, got {_show(version)}",
+                           rid)
     if version != PROTOCOL_VERSION:
-        raise MessageError(ERR_BAD_VERSION, f"protocol version {version} (this side speaks "
+        raise MessageError(ERR_BAD_VERSION, f"protocol version {_show(version)} (this side speaks "
                            f"{PROTOCOL_VERSION})", rid)
     kind = head.get("type")
-    if kind not in MESSAGE_TYPES:
-        raise MessageError(ERR_UNKNOWN_TYPE, f"unknown message type {kind!r}", rid)
+    if type(kind) is not str or kind not in MESSAGE_TYPES:
+        raise MessageError(ERR_UNKNOWN_TYPE, f"unknown message type {_show(kind)}", rid)
     return head
 
 
-def decode(parts: Sequence[Any], max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
-    """Multipart frames -> the Message they encode. Unknown header keys are ignored (a newer
-    minor revision may add fields); missing or mistyped known keys are ERR_BAD_FIELD."""
+@functools.lru_cache(maxsize=None)
+def _wire_fields(cls: type[Message]) -> tuple[tuple[str, Any, bool], ...]:
+    """(name, annotation, optional on the wire) of each header field of ``cls``, in order."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        if f.name == "data":
+            continue
+        tp = hints[f.name]
+        optional = typing.get_origin(tp) in (Union, types.UnionType) and type(None) in typing.get_args(tp)
+        out.append((f.name, tp, optional))
+    return tuple(out)
+
+
+def decode(parts: Sequence[Any], max_bytes: int = MAX_MESSAGE_BYTES,
+           accept: Optional[Collection[str]] = None) -> Message:
+    """Multipart frames -> the Message they encode. ``accept``: the types valid where the message
+    arrived (others are ERR_UNKNOWN_TYPE before their keys are looked at). Unknown header keys are
+    ignored (a newer minor revision may add fields); a missing (or null) key that is not optional,
+    or a mistyped one, is ERR_BAD_FIELD."""
     if len(parts) == 0:
         raise MessageError(ERR_BAD_PARTS, "empty message")
     total = sum(_nbytes(p) for p in parts)
@@ -360,19 +412,20 @@ def decode(parts: Sequence[Any], max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
     head = parse_header(parts[0])
     cls = MESSAGE_TYPES[head["type"]]
     rid = _readable_id(head)
+    if accept is not None and cls.TYPE not in accept:
+        raise MessageError(ERR_UNKNOWN_TYPE, f"{cls.TYPE!r} is not accepted here (expected one of "
+                           f"{', '.join(sorted(accept))})", rid)
     want = 2 if cls.PAYLOAD else 1
     if len(parts) != want:
         raise MessageError(ERR_BAD_PARTS, f"{cls.TYPE!r} has {want} part(s), got {len(parts)}", rid)
     kwargs: dict[str, Any] = {}
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        if f.name == "data":
+    for name, tp, optional in _wire_fields(cls):
+        value = head.get(name)
+        if value is None:
+            if not optional:
+                raise MessageError(ERR_BAD_FIELD, f"{cls.TYPE}: missing field {name!r}", rid)
             continue
-        if f.name not in head or head[f.name] is None:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise MessageError(ERR_BAD_FIELD, f"{cls.TYPE}: missing field {f.name!r}", rid)
-            continue
-        kwargs[f.name] = _coerce(hints[f.name], head[f.name], f"{cls.TYPE}.{f.name}", rid)
+        kwargs[name] = _coerce(tp, value, f"{cls.TYPE}.{name}", rid)
     if cls.PAYLOAD:
         kwargs["data"] = _view(parts[1])
     msg = cls(**kwargs)
@@ -380,8 +433,17 @@ def decode(parts: Sequence[Any], max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
     return msg
 
 
+def _text(value: str, where: str, rid: Optional[int]) -> str:
+    try:
+        return check_text(value, where)
+    except TextInputError as exc:
+        raise MessageError(ERR_BAD_FIELD, str(exc), rid) from exc
+
+
 def _coerce(tp: Any, value: Any, where: str, rid: Optional[int]) -> Any:
-    """Check ``value`` (parsed JSON) against the annotation ``tp``; ints are accepted for floats."""
+    """Check ``value`` (parsed JSON) against the annotation ``tp``; ints are accepted for floats.
+    Raises MessageError(ERR_BAD_FIELD); TypeError for an annotation this decoder does not know (a
+    bug here, not the peer's)."""
     origin = typing.get_origin(tp)
     if origin in (Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
@@ -392,28 +454,46 @@ def _coerce(tp: Any, value: Any, where: str, rid: Optional[int]) -> Any:
                 return _coerce(arg, value, where, rid)
             except MessageError:
                 continue
-        raise MessageError(ERR_BAD_FIELD, f"{where}: {value!r} has the wrong type", rid)
+        raise MessageError(ERR_BAD_FIELD, f"{where}: {_show(value)} has the wrong type", rid)
     if origin is list:
         (arg,) = typing.get_args(tp)
         if not isinstance(value, list):
-            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a list", rid)
+            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a list, got {_show(value)}", rid)
         return [_coerce(arg, v, where, rid) for v in value]
     if origin is dict:
         _, vt = typing.get_args(tp)
         if not isinstance(value, dict):
-            raise MessageError(ERR_BAD_FIELD, f"{where}: expected an object", rid)
-        return {k: _coerce(vt, v, f"{where}.{k}", rid) for k, v in value.items()}
+            raise MessageError(ERR_BAD_FIELD, f"{where}: expected an object, got {_show(value)}", rid)
+        return {_text(k, f"{where} key", rid): _coerce(vt, v, f"{where}[{_show(k)}]", rid)
+                for k, v in value.items()}
     if tp is Any:
         return value
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a finite number, got {value!r}", rid)
-        return float(value)
-    if tp in (int, str, bool):
-        if type(value) is not tp:
-            raise MessageError(ERR_BAD_FIELD, f"{where}: expected {tp.__name__}, got {value!r}", rid)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a number, got {_show(value)}", rid)
+        try:
+            number = float(value)
+        except OverflowError:  # a JSON integer beyond the float range
+            number = math.inf
+        if not math.isfinite(number):
+            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a finite number, got {_show(value)}", rid)
+        return number
+    if tp is int:
+        if type(value) is not int:
+            raise MessageError(ERR_BAD_FIELD, f"{where}: expected an integer, got {_show(value)}", rid)
+        if not INT_MIN <= value <= INT_MAX:
+            raise MessageError(ERR_BAD_FIELD, f"{where}: {_show(value)} does not fit a signed 64-bit "
+                               "integer", rid)
         return value
-    raise MessageError(ERR_INTERNAL, f"{where}: unsupported annotation {tp}", rid)
+    if tp is str:
+        if type(value) is not str:
+            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a string, got {_show(value)}", rid)
+        return _text(value, where, rid)
+    if tp is bool:
+        if type(value) is not bool:
+            raise MessageError(ERR_BAD_FIELD, f"{where}: expected true or false, got {_show(value)}", rid)
+        return value
+    raise TypeError(f"{where}: the decoder does not support the annotation {tp}")
 
 
 def _plain(value: Any) -> Any:
@@ -435,8 +515,8 @@ def split_envelope(parts: Sequence[Any]) -> tuple[list[Any], list[Any]]:
     return list(parts[:1]), list(parts[1:])
 
 
-__all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE_BYTES", "MAX_HEADER_BYTES", "MAX_TEXT_CHARS",
-           "ZMQ_MAXMSGSIZE", "ZMQ_MAXMSGSIZE_FACTOR", "ERROR_CODES", "ERR_BAD_PARTS", "ERR_OVERSIZED",
+__all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE_BYTES", "MAX_HEADER_BYTES", "MAX_TEXT_CHARS", "INT_MIN",
+           "INT_MAX", "ZMQ_MAXMSGSIZE", "ZMQ_MAXMSGSIZE_FACTOR", "ERROR_CODES", "ERR_BAD_PARTS", "ERR_OVERSIZED",
            "ERR_BAD_ENCODING", "ERR_BAD_JSON", "ERR_BAD_VERSION", "ERR_UNKNOWN_TYPE", "ERR_BAD_FIELD",
            "ERR_BAD_FRAME", "ERR_BAD_TURN", "ERR_INTERNAL", "MessageError", "Message", "Frame",
            "Describe", "Info", "Turn", "TurnReply", "UtteranceStart", "UtteranceStarted", "Reset", "ResetDone", "StatsRequest", "Stats",

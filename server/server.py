@@ -139,7 +139,8 @@ class Server:
         self._threads = [
             threading.Thread(target=self._frame_loop, args=(frames, handler.on_frame),
                              name="ugotme-frames", daemon=True),
-            threading.Thread(target=self._router_loop, args=(router, replies, handler.on_request),
+            threading.Thread(target=self._router_loop,
+                             args=(router, replies, handler.on_request, handler.failure_reply),
                              name="ugotme-router", daemon=True)]
         self._worker.start()
         for t in self._threads:
@@ -252,7 +253,8 @@ class Server:
             sock.close(linger=0)
 
     def _router_loop(self, router: zmq.Socket, replies: zmq.Socket,
-                     on_request: Callable[[list[bytes]], Optional[list[bytes]]]) -> None:
+                     on_request: Callable[[list[bytes]], Optional[list[bytes]]],
+                     failure_reply: Callable[[list[bytes]], list[bytes]]) -> None:
         poller = zmq.Poller()
         poller.register(router, zmq.POLLIN)
         poller.register(replies, zmq.POLLIN)
@@ -273,10 +275,10 @@ class Server:
                             break
                         try:
                             reply = on_request(parts)
-                        except Exception:  # noqa: BLE001 - keep serving the next request
+                        except Exception:  # noqa: BLE001 - a bug: still one reply, keep serving
                             log.exception("request handling failed")
                             self.stats.error(P.ERR_INTERNAL)
-                            reply = None
+                            reply = _failure(failure_reply, parts)
                         if reply is not None:
                             self._send(router, reply)
             self._forward(replies, router)  # replies of the last turns answered before stop
@@ -301,6 +303,16 @@ class Server:
         except zmq.ZMQError as exc:  # EHOSTUNREACH: the peer went away before its reply
             self.stats.error("reply_unroutable")
             log.info("reply not delivered: %s", exc)
+
+
+def _failure(failure_reply: Callable[[list[bytes]], list[bytes]],
+             parts: list[bytes]) -> Optional[list[bytes]]:
+    """The handler's failure reply to ``parts``; None (logged) if even that cannot be built."""
+    try:
+        return failure_reply(parts)
+    except Exception:  # noqa: BLE001 - the router thread must survive its handler
+        log.exception("no failure reply could be built; the request goes unanswered")
+        return None
 
 
 def _host(host: str) -> str:

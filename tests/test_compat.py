@@ -122,6 +122,12 @@ def test_new_dialogue_resets(server: Server, robot: CompatRobot, engine: FakeEng
     ([b"vle", b"hello", b"1.0", b"nan", b"0"], P.ERR_BAD_FIELD),
     ([b"vle", b"hello", b"1.0", b"1.0", b"maybe"], P.ERR_BAD_FIELD),
     ([b"vle", b"   ", b"1.0", b"1.0", b"0"], P.ERR_BAD_TURN),
+    ([b"vle", b"   ", b"1.0", b"1.0", b"1"], P.ERR_BAD_TURN),  # a blank robot piece: refused at once
+    ([b"vle", b"a\x00b", b"1.0", b"1.0", b"0"], P.ERR_BAD_FIELD),  # control characters are refused
+    ([b"vle", b"a\x1b[31m", b"1.0", b"1.0", b"1"], P.ERR_BAD_FIELD),
+    ([b"vle", b"\xed\xb2\x80", b"1.0", b"1.0", b"1"], P.ERR_BAD_ENCODING),  # an encoded surrogate
+    ([b"vle", b"hello", b"1e400", b"1.0", b"0"], P.ERR_BAD_FIELD),
+    ([b"vle", b"hello", b"1.0", b"1.0", b"9" * 5000], P.ERR_BAD_FIELD),  # beyond Python's int() digits
 ])
 def test_malformed_requests_fail_and_serving_goes_on(server: Server, robot: CompatRobot,
                                                      parts: list[bytes], code: str) -> None:
@@ -129,6 +135,28 @@ def test_malformed_requests_fail_and_serving_goes_on(server: Server, robot: Comp
     assert (reply.code, reply.animation) == (b"2", "None")
     assert server.snapshot()["errors"] == {code: 1}
     assert robot.send_turn("happy again", time.time(), 1.0).animation == animation_for("joy")
+
+
+class RefusesRobotTurns(FakeEngine):
+    def on_turn(self, text, start, end, **kw):  # noqa: ANN001, ANN201
+        if kw.get("from_robot"):
+            from ugotme.runtime.errors import TurnError
+
+            raise TurnError("this engine's prompt needs a speaker name")
+        return super().on_turn(text, start, end, **kw)
+
+
+def test_a_refused_robot_sentence_does_not_fail_the_human_turn(robot: CompatRobot) -> None:
+    engine = RefusesRobotTurns()
+    srv = start_server(engine, robot)
+    try:
+        assert robot.send_turn("Hello there.", time.time(), 1.0, from_robot=True).ok
+        assert robot.send_turn("I am so happy", time.time(), 1.0).animation == animation_for("joy")
+        assert robot.send_turn("still happy", time.time(), 1.0).animation == animation_for("joy")
+        assert srv.snapshot()["errors"] == {P.ERR_BAD_TURN: 1} and srv.snapshot()["turns_served"] == 2
+        assert engine.turn_calls()[-1].context == ["I am so happy"]  # the pieces were used up once
+    finally:
+        srv.stop()
 
 
 def test_bad_frames_are_counted(server: Server, robot: CompatRobot, engine: FakeEngine, jpeg: bytes) -> None:

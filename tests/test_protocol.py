@@ -89,6 +89,21 @@ def _head(**fields: object) -> bytes:
     return json.dumps(fields).encode()
 
 
+def _turn(**fields: object) -> bytes:
+    """A complete turn header with ``fields`` changed (None removes a key)."""
+    head: dict[str, object] = {"type": "turn", "v": 1, "id": 1, "text": "a", "end": 1.0, "duration": 1.0,
+                               "from_robot": False}
+    head.update(fields)
+    return json.dumps({k: v for k, v in head.items() if v is not None}).encode()
+
+
+def _frame(**fields: object) -> bytes:
+    head: dict[str, object] = {"type": "frame", "v": 1, "seq": 1, "stamp": 0.0, "frame_id": "cam",
+                               "format": "jpeg"}
+    head.update(fields)
+    return json.dumps({k: v for k, v in head.items() if v is not None}).encode()
+
+
 @pytest.mark.parametrize("parts, code", [
     ([], P.ERR_BAD_PARTS),
     ([b"\xff\xfe not utf-8"], P.ERR_BAD_ENCODING),
@@ -98,59 +113,106 @@ def _head(**fields: object) -> bytes:
     ([b"[" * 30000 + b"]" * 30000], P.ERR_BAD_JSON),  # nesting deep enough to exhaust recursion
     ([_head(type="reset", id=1)], P.ERR_BAD_VERSION),
     ([_head(type="reset", v=99, id=1)], P.ERR_BAD_VERSION),
+    ([_head(type="reset", v=2**64, id=1)], P.ERR_BAD_VERSION),
     ([_head(type="teleport", v=1)], P.ERR_UNKNOWN_TYPE),
+    ([_head(type=[], v=1, id=5)], P.ERR_UNKNOWN_TYPE),  # a type that is not a string
+    ([_head(type={}, v=1, id=5)], P.ERR_UNKNOWN_TYPE),
+    ([_head(type=None, v=1, id=5)], P.ERR_UNKNOWN_TYPE),
+    ([b'{"type":' + b"[" * 900 + b"]" * 900 + b',"v":1}'], P.ERR_UNKNOWN_TYPE),
     ([_head(type="reset", v=1, id=1), b"extra"], P.ERR_BAD_PARTS),
-    ([_head(type="frame", v=1, seq=1, stamp=0.0)], P.ERR_BAD_PARTS),
-    ([_head(type="turn", v=1, id=1, end=1.0)], P.ERR_BAD_FIELD),  # no text
+    ([_frame()], P.ERR_BAD_PARTS),
+    ([_turn(text=None)], P.ERR_BAD_FIELD),  # no text
+    ([_turn(from_robot=None)], P.ERR_BAD_FIELD),  # required: no default on the wire
+    ([_head(type="reset", v=1)], P.ERR_BAD_FIELD),  # no id
+    ([_head(type="describe", v=1, id=None)], P.ERR_BAD_FIELD),  # null is absent
+    ([_head(type="stats", v=1, id=-1)], P.ERR_BAD_FIELD),
+    ([_head(type="stats", v=1, id=2**63)], P.ERR_BAD_FIELD),  # beyond a signed 64-bit integer
     ([_head(type="utterance_start", v=1, id=1)], P.ERR_BAD_FIELD),  # no stamp
     ([_head(type="utterance_start", v=1, id=1, stamp="now")], P.ERR_BAD_FIELD),
     ([_head(type="utterance_start", v=1, id=-1, stamp=1.0)], P.ERR_BAD_FIELD),
-    ([_head(type="turn", v=1, id=1, text=5, end=1.0)], P.ERR_BAD_FIELD),
-    ([_head(type="turn", v=1, id=1, text="a", end="soon")], P.ERR_BAD_FIELD),
-    ([_head(type="turn", v=1, id=1, text="a", end=1.0, from_robot=1)], P.ERR_BAD_FIELD),
-    ([_head(type="turn", v=1, id=1, text="a", end=1.0, duration=-1.0)], P.ERR_BAD_FIELD),
-    ([_head(type="turn", v=1, id=1, text="a" * (P.MAX_TEXT_CHARS + 1), end=1.0)], P.ERR_OVERSIZED),
-    ([_head(type="frame", v=1, seq=1, stamp=0.0, format="png"), b"x"], P.ERR_BAD_FRAME),
-    ([_head(type="frame", v=1, seq=1, stamp=0.0, format="bgr8"), b"xxx"], P.ERR_BAD_FRAME),
-    ([_head(type="frame", v=1, seq=1, stamp=0.0, format="rgb8", width=2, height=2), b"x" * 11],
-     P.ERR_BAD_FRAME),
-    ([_head(type="frame", v=1, seq=1, stamp=0.0), b""], P.ERR_BAD_FRAME),
-    ([_head(type="frame", v=1, seq=-1, stamp=0.0), b"x"], P.ERR_BAD_FIELD),
+    ([_head(type="utterance_start", v=1, id=1, stamp=1.0, person_id="a\x00")], P.ERR_BAD_FIELD),
+    ([_turn(text=5)], P.ERR_BAD_FIELD),
+    ([_turn(end="soon")], P.ERR_BAD_FIELD),
+    ([_turn(end=10**400)], P.ERR_BAD_FIELD),  # an integer beyond the float range
+    ([_turn(end=float("inf"))], P.ERR_BAD_JSON),  # written as Infinity
+    ([_turn(end=[1.0])], P.ERR_BAD_FIELD),
+    ([_turn(from_robot=1)], P.ERR_BAD_FIELD),
+    ([_turn(duration=-1.0)], P.ERR_BAD_FIELD),
+    ([_turn(id=2**64)], P.ERR_BAD_FIELD),
+    ([_turn(text="Nice to meet you \udc80 too.")], P.ERR_BAD_FIELD),  # a lone surrogate
+    ([_turn(text="\ud83d\ude00 ok")], None),  # an escaped surrogate pair is one character
+    ([_turn(text="tab\there\r\nnew line")], None),  # TAB, CR, LF are allowed
+    ([_turn(text="nul \x00 inside")], P.ERR_BAD_FIELD),
+    ([_turn(text="esc \x1b[31m")], P.ERR_BAD_FIELD),
+    ([_turn(text="c1 \x85")], P.ERR_BAD_FIELD),
+    ([_turn(speaker="Ann\udc80")], P.ERR_BAD_FIELD),
+    ([_turn(text="a" * (P.MAX_TEXT_CHARS + 1))], P.ERR_OVERSIZED),
+    ([_frame(format="png"), b"x"], P.ERR_BAD_FRAME),
+    ([_frame(format=None), b"x"], P.ERR_BAD_FIELD),  # required: no default on the wire
+    ([_frame(frame_id=None), b"x"], P.ERR_BAD_FIELD),
+    ([_frame(frame_id="cam\udc80"), b"x"], P.ERR_BAD_FIELD),
+    ([_frame(format="bgr8"), b"xxx"], P.ERR_BAD_FRAME),
+    ([_frame(format="rgb8", width=2, height=2), b"x" * 11], P.ERR_BAD_FRAME),
+    ([_frame(format="rgb8", width=16385, height=1), b"x" * 3 * 16385], P.ERR_BAD_FRAME),
+    ([_frame(), b""], P.ERR_BAD_FRAME),
+    ([_frame(seq=-1), b"x"], P.ERR_BAD_FIELD),
+    ([_frame(seq=2**64), b"x"], P.ERR_BAD_FIELD),
+    ([_frame(seq=2**63), b"x"], P.ERR_BAD_FIELD),
+    ([_frame(width=2**64), b"x"], P.ERR_BAD_FIELD),
     ([b" " * (P.MAX_HEADER_BYTES + 1)], P.ERR_OVERSIZED),
-    ([_head(type="frame", v=1, seq=1, stamp=0.0), b"x" * (P.MAX_MESSAGE_BYTES + 1)], P.ERR_OVERSIZED),
+    ([_frame(), b"x" * (P.MAX_MESSAGE_BYTES + 1)], P.ERR_OVERSIZED),
 ])
 def test_malformed_messages_raise_typed_errors(parts: list[bytes], code: str) -> None:
+    if code is None:
+        P.decode(parts)  # accepted
+        return
     assert _code(parts) == code
 
 
-def test_error_keeps_the_request_id_when_readable() -> None:
+def test_checks_run_in_the_documented_order() -> None:
+    """size -> encoding -> JSON -> version -> type -> parts -> keys -> values."""
+    assert _code([b"\xff" * (P.MAX_HEADER_BYTES + 1)]) == P.ERR_OVERSIZED
+    assert _code([b'\xff{"v":2}']) == P.ERR_BAD_ENCODING
+    assert _code([b'{"v":2,"type":"nope"']) == P.ERR_BAD_JSON
+    assert _code([_head(type="nope", v=2)]) == P.ERR_BAD_VERSION
+    assert _code([_head(type="nope", v=1), b"extra"]) == P.ERR_UNKNOWN_TYPE
+    assert _code([_turn(text=None), b"extra"]) == P.ERR_BAD_PARTS
+    assert _code([_turn(text=None, id=-1)]) == P.ERR_BAD_FIELD  # missing before out of range
+    with pytest.raises(P.MessageError) as info:  # a type valid elsewhere: refused before its keys
+        P.decode([_head(type="info", v=1)], accept=P.REQUEST_TYPES)
+    assert info.value.code == P.ERR_UNKNOWN_TYPE
     with pytest.raises(P.MessageError) as info:
-        P.decode([_head(type="turn", v=1, id=42, end=1.0)])
-    assert info.value.request_id == 42
-
-
-def test_nan_cannot_be_sent() -> None:
-    with pytest.raises(P.MessageError) as info:
-        P.Turn(id=1, text="a", end=float("nan")).to_frames()
-    assert info.value.code == P.ERR_BAD_FIELD
-
-
-def test_from_frames_checks_the_type() -> None:
-    with pytest.raises(P.MessageError) as info:
-        P.Turn.from_frames(P.Reset(id=1).to_frames())
+        P.decode([_turn(), b"x"], accept=(P.Frame.TYPE,))
     assert info.value.code == P.ERR_UNKNOWN_TYPE
 
 
-def test_split_envelope_dealer_and_req() -> None:
-    assert P.split_envelope([b"id", b"{}"]) == ([b"id"], [b"{}"])
-    assert P.split_envelope([b"id", b"", b"{}"]) == ([b"id", b""], [b"{}"])
-
-
-def test_every_error_code_is_documented() -> None:
+def _documented_keys() -> dict[str, dict[str, bool]]:
+    """PROTOCOL.md's key tables: message type -> {key: optional (marked ``?``)}. A table belongs to
+    the type named by the heading above it, or by a line "`type`:" just before it."""
+    import re
     from pathlib import Path
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "PROTOCOL.md").read_text(encoding="utf-8")
-    for code in P.ERROR_CODES:
-        assert f"`{code}`" in doc, code
-    for kind in P.MESSAGE_TYPES:
-        assert f"`{kind}`" in doc, kind
+    tables: dict[str, dict[str, bool]] = {}
+    owner = None
+    for line in doc.splitlines():
+        heading = re.match(r"^###\s+`(\w+)`", line)
+        label = re.match(r"^`(\w+)`:\s*$", line)
+        if heading or label:
+            owner = (heading or label).group(1)
+            continue
+        if line.startswith("## "):
+            owner = None
+        row = re.match(r"^\| `(\w+)`(\?)? \|", line)
+        if row and owner is not None:
+            tables.setdefault(owner, {})[row.group(1)] = row.group(2) == "?"
+    return tables
+
+
+def test_documented_keys_match_the_decoder() -> None:
+    """Every key of every table in PROTOCOL.md, and whether it is optional (``?``), is what the
+    decoder requires, and the other way round."""
+    tables = _documented_keys()
+    for cls in (P.Frame, P.Turn, P.TurnReply, P.UtteranceStart, P.Info, P.Stats, P.Error):
+        wire = {name: optional for name, _, optional in P._wire_fields(cls)}
+        assert tables.get(cls.TYPE) == wire, cls.TYPE

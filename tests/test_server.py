@@ -198,17 +198,33 @@ def test_frames_keep_flowing_during_inference(server: Server, engine: FakeEngine
         ctx.term()
 
 
+def _j(**head: object) -> list[bytes]:
+    return [json.dumps(head).encode()]
+
+
+# (request body, error code, the id the error carries: a valid id once the header is a JSON object)
 MALFORMED = [
-    ([b"{not json"], P.ERR_BAD_JSON),
-    ([b"\xc3\x28\xa0\xa1"], P.ERR_BAD_ENCODING),
-    ([json.dumps({"type": "warp", "v": 1, "id": 1}).encode()], P.ERR_UNKNOWN_TYPE),
-    ([json.dumps({"type": "reset", "v": 1, "id": 2}).encode(), b"extra part"], P.ERR_BAD_PARTS),
-    ([json.dumps({"type": "turn", "v": 1, "id": 3, "text": "hi"}).encode()], P.ERR_BAD_FIELD),
-    ([json.dumps({"type": "turn", "v": 7, "id": 4, "text": "hi", "end": 1}).encode()], P.ERR_BAD_VERSION),
-    ([json.dumps({"type": "turn", "v": 1, "id": 5, "text": "   ", "end": 1}).encode()], P.ERR_BAD_TURN),
-    ([json.dumps({"type": "info", "v": 1}).encode()], P.ERR_BAD_FIELD),
-    (P.ResetDone(id=6).to_frames(), P.ERR_UNKNOWN_TYPE),  # a reply type is not a request
-    ([json.dumps({"type": "reset", "v": 1, "id": 7}).encode(), b"x" * (1 << 20)], P.ERR_OVERSIZED),
+    ([b"{not json"], P.ERR_BAD_JSON, None),
+    ([b"\xc3\x28\xa0\xa1"], P.ERR_BAD_ENCODING, None),
+    (_j(type="warp", v=1, id=1), P.ERR_UNKNOWN_TYPE, 1),
+    (_j(type="reset", v=1, id=2) + [b"extra part"], P.ERR_BAD_PARTS, 2),
+    (_j(type="turn", v=1, id=3, text="hi"), P.ERR_BAD_FIELD, 3),
+    (_j(type="turn", v=7, id=4, text="hi", end=1), P.ERR_BAD_VERSION, 4),
+    (_j(type="turn", v=1, id=5, text="   ", end=1, from_robot=False), P.ERR_BAD_TURN, 5),
+    (_j(type="turn", v=1, id=5, text="hi", end=1, duration=1), P.ERR_BAD_FIELD, 5),  # from_robot required
+    (_j(type="info", v=1), P.ERR_UNKNOWN_TYPE, None),  # not a request: refused before its keys
+    (P.ResetDone(id=6).to_frames(), P.ERR_UNKNOWN_TYPE, 6),  # a reply type is not a request
+    (_j(type="reset", v=1, id=7) + [b"x" * (1 << 20)], P.ERR_OVERSIZED, None),  # before parsing
+    ([b'{"type":[],"v":1,"id":5}'], P.ERR_UNKNOWN_TYPE, 5),  # a type that is not a string
+    ([b'{"type":{},"v":1,"id":5}'], P.ERR_UNKNOWN_TYPE, 5),
+    ([b'{"type":"stats","v":1,"id":18446744073709551616}'], P.ERR_BAD_FIELD, None),  # 2**64
+    ([b'{"type":"stats","v":1,"id":-3}'], P.ERR_BAD_FIELD, None),
+    ([b'{"type":"turn","v":1,"id":8,"text":"a","end":1' + b"0" * 400 + b',"from_robot":true}'],
+     P.ERR_BAD_FIELD, 8),  # an integer beyond the float range
+    (_j(type="turn", v=1, id=9, text="Nice to meet you \udc80 too.", end=1, from_robot=True),
+     P.ERR_BAD_FIELD, 9),  # a lone surrogate (a valid JSON escape)
+    (_j(type="turn", v=1, id=10, text="nul\x00", end=1, from_robot=True), P.ERR_BAD_FIELD, 10),
+    ([], P.ERR_BAD_PARTS, None),  # identity only: sent as one empty part (read as a REQ delimiter)
 ]
 
 
@@ -216,18 +232,21 @@ def test_malformed_requests_get_error_replies_and_serving_goes_on(server: Server
     ctx = zmq.Context()
     sock = _dealer(server, ctx)
     try:
-        for parts, code in MALFORMED:
-            sock.send_multipart(parts)
-            reply = _recv(sock)
+        for parts, code, rid in MALFORMED:
+            sock.send_multipart(parts or [b""])
+            reply_parts = sock.recv_multipart() if sock.poll(5000, zmq.POLLIN) else None
+            assert reply_parts is not None, f"no reply to {parts!r}"
+            reply = P.decode(reply_parts[1:] if not parts else reply_parts)  # the delimiter echoed
             assert isinstance(reply, P.Error), parts
             assert reply.code == code, (parts, reply)
+            assert reply.id == rid, (parts, reply)
         sock.send_multipart(P.Turn(id=42, text="how are you?", end=1.0, duration=1.0).to_frames())
         reply = _recv(sock)
         assert isinstance(reply, P.TurnReply) and reply.id == 42
         sock.send_multipart(P.StatsRequest(id=43).to_frames())
         stats = _recv(sock)
         assert isinstance(stats, P.Stats)
-        assert sum(stats.errors.values()) == len(MALFORMED)
+        assert sum(stats.errors.values()) == len(MALFORMED) and P.ERR_INTERNAL not in stats.errors
         assert stats.turns_failed == 1 and stats.turns_served == 1
     finally:
         sock.close()
@@ -261,8 +280,13 @@ def test_malformed_frames_are_counted_and_dropped(server: Server, engine: FakeEn
             P.Reset(id=1).to_frames(),  # not a frame
             [good[0], jpeg[: len(jpeg) // 2]],  # truncated JPEG
             [good[0], b"\xff\xd8" + b"\x00" * 100 + b"\xff\xd9"],  # corrupt JPEG
-            [json.dumps({"type": "frame", "v": 1, "seq": 2, "stamp": 1.0, "format": "bgr8",
-                         "width": 4, "height": 4}).encode(), b"x" * 47],  # wrong raw size
+            [json.dumps({"type": "frame", "v": 1, "seq": 2, "stamp": 1.0, "frame_id": "cam",
+                         "format": "bgr8", "width": 4, "height": 4}).encode(), b"x" * 47],  # wrong raw size
+            [json.dumps({"type": "frame", "v": 1, "seq": 2**64, "stamp": 1.0, "frame_id": "cam",
+                         "format": "jpeg"}).encode(), jpeg],  # seq beyond 64 bits
+            [json.dumps({"type": "frame", "v": 1, "seq": 2, "stamp": 1.0, "frame_id": "cam"}).encode(),
+             jpeg],  # format is required
+            [b'{"type":[],"v":1,"seq":2}', jpeg],  # a type that is not a string
         ]
         for parts in bad:
             push.send_multipart(parts)
@@ -271,8 +295,9 @@ def test_malformed_frames_are_counted_and_dropped(server: Server, engine: FakeEn
         stats = lk.stats()
         assert stats.frames_received == 3  # two corrupt JPEGs stored, found at decode; one good
         assert stats.decode_errors == 2 + 1  # engine's two + the wrong raw size rejected here
-        assert stats.errors == {P.ERR_BAD_JSON: 1, P.ERR_BAD_PARTS: 2, P.ERR_UNKNOWN_TYPE: 1,
-                                P.ERR_BAD_FRAME: 1}
+        assert stats.errors == {P.ERR_BAD_JSON: 1, P.ERR_BAD_PARTS: 2, P.ERR_UNKNOWN_TYPE: 2,
+                                P.ERR_BAD_FRAME: 1, P.ERR_BAD_FIELD: 2}
+        assert stats.engine["frames_received"] == 3  # nothing refused here reached the engine
     finally:
         lk.close()
         push.close()
