@@ -137,5 +137,6 @@ def _run(args: argparse.Namespace) -> int:
         return 130
     finally:
         link.close()  # type: ignore[attr-defined]
-    log.info("frames sent %d, dropped %d", report.frames_sent, report.frames_dropped)
+    log.info("frames sent %d, dropped %d; corrupt replies %d", report.frames_sent, report.frames_dropped,
+             report.replies_corrupt)
     return 1 if any(o.error for o in report.outcomes) else 0

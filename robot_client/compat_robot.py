@@ -12,14 +12,19 @@ from typing import Optional
 
 import zmq
 
-from ..runtime.errors import UGotMeError
-from ..server.compat import CODE_SUCCESS, RESET_UTTERANCE
+from ..runtime.errors import TextInputError, UGotMeError
+from ..runtime.text_input import check_text
+from ..server.compat import CODE_FAIL, CODE_SUCCESS, RESET_UTTERANCE
 
 log = logging.getLogger(__name__)
 
 
 class CompatTimeout(UGotMeError, TimeoutError):
     """The server sent no reply in time."""
+
+
+class CompatReplyError(UGotMeError):
+    """The server's reply was not ``[code, animation]`` with a known code and UTF-8 text."""
 
 
 @dataclass
@@ -58,6 +63,7 @@ class CompatRobot:
         self.turn_port = _bind(self._dealer, opts.host, opts.turn_port)
         self.frames_sent = 0
         self.frames_dropped = 0
+        self.replies_corrupt = 0  # replies that were not [code, animation] (see send_raw)
 
     def send_frame(self, data: bytes, stamp: float = 0.0, fmt: str = "jpeg",
                    width: Optional[int] = None, height: Optional[int] = None) -> bool:
@@ -81,7 +87,9 @@ class CompatRobot:
         return self.send_turn(RESET_UTTERANCE, time.time(), 0.0, from_robot=True, timeout_s=timeout_s)
 
     def send_raw(self, parts: list[bytes], timeout_s: Optional[float] = None) -> CompatReply:
-        """Send any multipart request (tests use it for malformed ones) and read the reply."""
+        """Send any multipart request (tests use it for malformed ones) and read the reply.
+        A reply that is not ``[b"1" | b"2", UTF-8 animation]`` is counted in ``replies_corrupt``,
+        logged, and raised as CompatReplyError (this wire has no ids: it was the answer)."""
         wait = self.options.timeout_s if timeout_s is None else timeout_s
         if not self._dealer.poll(int(wait * 1000), zmq.POLLOUT):  # no server connected yet
             raise CompatTimeout(f"no server connected within {wait} s")
@@ -89,9 +97,12 @@ class CompatRobot:
         if not self._dealer.poll(int(wait * 1000), zmq.POLLIN):
             raise CompatTimeout(f"no reply within {wait} s")
         reply = self._dealer.recv_multipart()
-        code = reply[0] if reply else b""
-        animation = b"".join(reply[1:2]).decode("utf-8", errors="replace")
-        return CompatReply(code, animation)
+        try:
+            return parse_reply(reply)
+        except CompatReplyError as exc:
+            self.replies_corrupt += 1
+            log.warning("corrupt compat reply: %s", exc)
+            raise
 
     def close(self) -> None:
         self._pub.close(linger=0)
@@ -104,6 +115,20 @@ class CompatRobot:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def parse_reply(parts: list[bytes]) -> CompatReply:
+    """``[code, animation]`` -> CompatReply; CompatReplyError for anything else."""
+    if len(parts) != 2:
+        raise CompatReplyError(f"expected 2 parts, got {len(parts)}")
+    code, raw = parts
+    if code not in (CODE_SUCCESS, CODE_FAIL):
+        raise CompatReplyError(f"unknown reply code {code[:16]!r}")
+    try:
+        animation = check_text(raw.decode("utf-8"), "animation")
+    except (UnicodeDecodeError, TextInputError) as exc:
+        raise CompatReplyError(f"animation is not clean UTF-8 text: {exc}") from exc
+    return CompatReply(code, animation)
 
 
 def _bind(sock: zmq.Socket, host: str, port: int) -> int:

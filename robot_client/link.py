@@ -3,6 +3,11 @@ on a DEALER socket, using the same message classes as the server (ugotme.server.
 
 Thread use: ``send_frame`` from the streaming thread only; every request method from one other
 thread (each socket belongs to one thread).
+
+Replies are decoded as strictly as the server decodes requests: a corrupt reply (not a valid
+message, or of the wrong type) is counted in ``replies_corrupt`` and logged; when it carries the
+request's id the request fails with CorruptReplyError at once, otherwise it is skipped and the
+reply is still awaited. Frames keep streaming either way.
 """
 
 from __future__ import annotations
@@ -32,6 +37,15 @@ class RequestError(UGotMeError):
 
 class RequestTimeout(UGotMeError, TimeoutError):
     """No reply within the timeout (server down, restarted, or overloaded)."""
+
+
+class CorruptReplyError(UGotMeError):
+    """The reply to a request was not a valid message of the expected type (``code``: the
+    protocol error code that decoding it gave)."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"corrupt reply ({code}): {message}")
+        self.code = code
 
 
 @dataclass
@@ -68,6 +82,7 @@ class NativeLink:
         self._seq = itertools.count(0)
         self.frames_sent = 0
         self.frames_dropped = 0
+        self.replies_corrupt = 0  # replies that did not decode (or had the wrong type), see request
 
     # --- frames -----------------------------------------------------------------------------
     def send_frame(self, data: bytes, stamp: float, fmt: str = "jpeg", width: Optional[int] = None,
@@ -102,7 +117,15 @@ class NativeLink:
             if left_ms <= 0 or not self._dealer.poll(left_ms, zmq.POLLIN):
                 raise RequestTimeout(f"no reply to {msg.TYPE} {want} within the timeout")
             parts = self._dealer.recv_multipart()
-            reply = P.decode(parts)
+            try:
+                reply = P.decode(parts)
+            except P.MessageError as exc:
+                self.replies_corrupt += 1
+                log.warning("corrupt reply while waiting for %s %s (%s): %s", msg.TYPE, want, exc.code,
+                            exc.detail)
+                if exc.request_id is not None and exc.request_id == want:
+                    raise CorruptReplyError(exc.code, exc.detail) from exc
+                continue  # whose it was is unknown: ours may still come
             if getattr(reply, "id", None) != want:
                 log.debug("skipping a stale reply %s %s", reply.TYPE, getattr(reply, "id", None))
                 continue
@@ -110,9 +133,17 @@ class NativeLink:
                 raise RequestError(reply.code, reply.message)
             return reply
 
+    def _expect(self, reply: P.Message, cls: type
+                ) -> "Union[P.Info, P.TurnReply, P.ResetDone, P.Stats, P.UtteranceStarted]":
+        if not isinstance(reply, cls):
+            self.replies_corrupt += 1
+            log.warning("corrupt reply: expected %s, got %s", cls.TYPE, reply.TYPE)
+            raise CorruptReplyError(P.ERR_UNKNOWN_TYPE, f"expected {cls.TYPE!r}, got {reply.TYPE!r}")
+        return reply
+
     def describe(self, timeout_s: Optional[float] = None) -> P.Info:
         reply = self.request(P.Describe(next(self._ids)), timeout_s)
-        return _expect(reply, P.Info)
+        return self._expect(reply, P.Info)
 
     def turn(self, text: str, end: float, start: Optional[float] = None,
              duration: Optional[float] = None, speaker: Optional[str] = None,
@@ -120,20 +151,20 @@ class NativeLink:
              timeout_s: Optional[float] = None) -> P.TurnReply:
         msg = P.Turn(id=next(self._ids), text=text, end=end, start=start, duration=duration,
                      speaker=speaker, from_robot=from_robot, person_id=person_id)
-        return _expect(self.request(msg, timeout_s), P.TurnReply)
+        return self._expect(self.request(msg, timeout_s), P.TurnReply)
 
     def utterance_start(self, stamp: float, speaker: Optional[str] = None,
                         person_id: Optional[str] = None,
                         timeout_s: Optional[float] = None) -> P.UtteranceStarted:
         """Tell the server a human utterance started at ``stamp`` (frame clock); answered at once."""
         msg = P.UtteranceStart(id=next(self._ids), stamp=stamp, speaker=speaker, person_id=person_id)
-        return _expect(self.request(msg, timeout_s), P.UtteranceStarted)
+        return self._expect(self.request(msg, timeout_s), P.UtteranceStarted)
 
     def reset(self, timeout_s: Optional[float] = None) -> P.ResetDone:
-        return _expect(self.request(P.Reset(next(self._ids)), timeout_s), P.ResetDone)
+        return self._expect(self.request(P.Reset(next(self._ids)), timeout_s), P.ResetDone)
 
     def stats(self, timeout_s: Optional[float] = None) -> P.Stats:
-        return _expect(self.request(P.StatsRequest(next(self._ids)), timeout_s), P.Stats)
+        return self._expect(self.request(P.StatsRequest(next(self._ids)), timeout_s), P.Stats)
 
     def close(self) -> None:
         self._push.close(linger=0)
@@ -147,9 +178,3 @@ class NativeLink:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-
-def _expect(reply: P.Message, cls: type
-            ) -> "Union[P.Info, P.TurnReply, P.ResetDone, P.Stats, P.UtteranceStarted]":
-    if not isinstance(reply, cls):
-        raise P.MessageError(P.ERR_UNKNOWN_TYPE, f"expected {cls.TYPE!r}, got {reply.TYPE!r}")
-    return reply

@@ -49,6 +49,7 @@ class RobotReport:
     frames_sent: int = 0
     frames_dropped: int = 0
     frames_late: int = 0
+    replies_corrupt: int = 0  # server replies that did not decode (counted and logged by the link)
     encode_ms_p50: float = 0.0
     seconds: float = 0.0
 
@@ -96,6 +97,7 @@ class RobotClient:
         stats = self.streamer.stats
         report.frames_sent, report.frames_dropped = stats.frames_sent, stats.frames_dropped
         report.frames_late = stats.frames_late
+        report.replies_corrupt = self.link.replies_corrupt
         report.encode_ms_p50 = float(np.median(list(stats.encode_ms))) if stats.encode_ms else 0.0
         report.seconds = time.time() - start
         return report
@@ -134,7 +136,7 @@ class RobotClient:
             else:
                 outcome.compat = self.link.send_turn(turn.text, end, turn.duration, turn.robot,
                                                      self.timeout_s)
-        except UGotMeError as exc:  # ProtocolError, RequestError, timeouts
+        except UGotMeError as exc:  # ProtocolError, RequestError, corrupt replies, timeouts
             outcome.error = str(exc)
             log.warning("turn at %.1f s failed: %s", turn.at, exc)
         outcome.round_trip_ms = (time.perf_counter() - t0) * 1000.0

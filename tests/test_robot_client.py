@@ -10,15 +10,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import zmq
 
 from fake_engine import FakeEngine, animation_for
+from ugotme.robot_client.compat_robot import parse_reply as parse_compat_reply
 from ugotme.robot_client.executor import LOOK_AT, PLAY_SEQUENCE, AmecaExecutor, HeadTurner, LoggingExecutor
-from ugotme.robot_client.link import LinkOptions, NativeLink
+from ugotme.robot_client.link import CorruptReplyError, LinkOptions, NativeLink
 from ugotme.robot_client.robot import RobotClient
 from ugotme.robot_client.scene import HEAD_COLS, HEAD_ROWS, Scene, SceneOptions, load_photo
 from ugotme.robot_client.script import ScriptError, ScriptTurn, load_script, parse_line, stdin_turns
 from ugotme.robot_client.sources import FolderSource, SceneSource, SourceError, VideoSource, open_source
 from ugotme.robot_client.streamer import FrameStreamer, StreamOptions
+from ugotme.runtime.errors import UGotMeError
+from ugotme.server import protocol as P
 from ugotme.server.server import Server, ServerOptions
 
 pytestmark = pytest.mark.timeout(60)
@@ -233,3 +237,104 @@ def test_robot_cli_with_a_script(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert len(rows) == 1
     assert rows[0]["emotion"] == "surprise" and rows[0]["untrained_components"] == ["fusion"]
     assert engine.stats().frames_decoded > 0
+
+
+# --- corrupt replies --------------------------------------------------------------------------
+
+def _scripted_link(router: "scripted_router.ScriptedRouter") -> NativeLink:  # noqa: F821
+    return NativeLink(LinkOptions(frame_port=router.frame_port, turn_port=router.port, timeout_s=5.0))
+
+
+def test_a_corrupt_reply_is_counted_and_the_right_one_still_read() -> None:
+    from scripted_router import ScriptedRouter, correct_reply
+
+    router = ScriptedRouter()
+    link = _scripted_link(router)
+    try:
+        # garbage (no readable id) and a stale reply, then the real one: the request succeeds
+        router.scripts.append(lambda m: [[b"\xff\xfe garbage"], [b"{}"], [b'{"type":"info","v":1}'],
+                                         P.ResetDone(id=999).to_frames(), correct_reply(m)])
+        assert isinstance(link.reset(), P.ResetDone)
+        assert link.replies_corrupt == 3
+        # a corrupt reply that carries this request's id: it was the answer, the request fails now
+        router.scripts.append(lambda m: [[json.dumps({"type": "turn_result", "v": 1, "id": m.id}).encode()]])
+        with pytest.raises(CorruptReplyError) as info:
+            link.turn("hello", end=1.0, duration=1.0, timeout_s=2.0)
+        assert info.value.code == P.ERR_BAD_FIELD and link.replies_corrupt == 4
+        # the right id but the wrong type
+        router.scripts.append(lambda m: [P.ResetDone(id=m.id).to_frames()])
+        with pytest.raises(CorruptReplyError) as info:
+            link.turn("hello", end=1.0, duration=1.0)
+        assert info.value.code == P.ERR_UNKNOWN_TYPE and link.replies_corrupt == 5
+        assert isinstance(link.turn("hello again", end=2.0, duration=1.0), P.TurnReply)  # still serving
+    finally:
+        link.close()
+        router.close()
+
+
+def test_robot_keeps_streaming_through_corrupt_replies() -> None:
+    from scripted_router import ScriptedRouter
+
+    router = ScriptedRouter()
+    link = _scripted_link(router)
+    client = RobotClient(link, SceneSource(SceneOptions(width=160, height=90)), StreamOptions(fps=25),
+                         LoggingExecutor(), timeout_s=2.0, utterance_hints=False)
+
+    def corrupt(m: P.Message) -> list[list[bytes]]:  # the right id, a mistyped key
+        return [[b'{"type":"turn_result","v":1,"id":' + str(m.id).encode() + b',"probabilities":7}']]
+
+    router.scripts.extend([corrupt, corrupt])
+    try:
+        report = client.run([ScriptTurn(0.2, "first", duration=0.2), ScriptTurn(0.4, "second", duration=0.2),
+                             ScriptTurn(0.8, "third", duration=0.2)], tail_s=0.3)
+    finally:
+        link.close()
+        router.close()
+    assert [o.error is not None for o in report.outcomes] == [True, True, False]
+    assert "corrupt reply (bad_field)" in (report.outcomes[0].error or "")
+    assert report.replies_corrupt == 2
+    assert report.outcomes[2].reply is not None and report.outcomes[2].expression
+    assert report.frames_sent >= 15 and router.frames >= 15  # the camera never stopped
+
+
+def test_compat_robot_counts_corrupt_replies() -> None:
+    import threading
+
+    from ugotme.robot_client.compat_robot import CompatReplyError, CompatRobot, CompatRobotOptions
+
+    robot = CompatRobot(CompatRobotOptions(frame_port=0, turn_port=0, timeout_s=5.0))
+    replies = [[b"1"], [b"7", b"x"], [b"1", b"\xff\xfe"], [b"1", b"a\x00b"], [b"1", b"ok", b"more"],
+               [b"1", b"Chat Expressions.dir/Chat_G2_Happy_1.project"]]
+    ctx = zmq.Context()
+    server = ctx.socket(zmq.ROUTER)
+    server.linger = 0
+    server.connect(f"tcp://127.0.0.1:{robot.turn_port}")
+
+    def answer() -> None:  # the server side, one reply per request, as scripted
+        for reply in replies:
+            if not server.poll(5000, zmq.POLLIN):
+                return
+            identity = server.recv_multipart()[0]
+            server.send_multipart([identity, *reply])
+
+    thread = threading.Thread(target=answer, daemon=True)
+    thread.start()
+    try:
+        for _ in replies[:-1]:
+            with pytest.raises(CompatReplyError):
+                robot.send_turn("hi", 1.0, 1.0)
+        assert robot.replies_corrupt == len(replies) - 1
+        assert robot.send_turn("hi", 1.0, 1.0).animation.endswith("Happy_1.project")
+    finally:
+        thread.join(5.0)
+        server.close(linger=0)
+        ctx.term()
+        robot.close()
+
+
+def test_compat_reply_parsing() -> None:
+    assert parse_compat_reply([b"2", b"None"]).animation == "None"
+    assert parse_compat_reply([b"1", b""]).ok
+    for bad in ([], [b"1"], [b"", b""], [b"1", b"\xed\xb2\x80"], [b"2", b"x", b"y"]):
+        with pytest.raises(UGotMeError):
+            parse_compat_reply(bad)
