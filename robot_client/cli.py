@@ -12,9 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Optional
 
-from ..runtime.errors import UGotMeError
-from ..server import protocol as P
-from ..server.security import ClientCurve
+from ugotme.errors import UGotMeError
+from ugotme.wire import protocol as P
+from ugotme.wire.security import ClientCurve
 from .compat_robot import CompatRobot, CompatRobotOptions
 from .executor import LoggingExecutor
 from .link import LinkOptions, NativeLink

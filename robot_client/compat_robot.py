@@ -12,9 +12,9 @@ from typing import Optional
 
 import zmq
 
-from ..runtime.errors import TextInputError, UGotMeError
-from ..runtime.text_input import check_text
-from ..server.compat import CODE_FAIL, CODE_SUCCESS, RESET_UTTERANCE
+from ugotme.errors import TextInputError, UGotMeError
+from ugotme.text_check import check_text
+from ugotme.wire.compat import CODE_FAIL, CODE_SUCCESS, RESET_UTTERANCE
 
 log = logging.getLogger(__name__)
 

@@ -20,9 +20,9 @@ from typing import Optional, Union
 
 import zmq
 
-from ..runtime.errors import UGotMeError
-from ..server import protocol as P
-from ..server.security import ClientCurve, secure_client_socket
+from ugotme.errors import UGotMeError
+from ugotme.wire import protocol as P
+from ugotme.wire.security import ClientCurve, secure_client_socket
 
 log = logging.getLogger(__name__)
 

@@ -10,8 +10,8 @@ from typing import Callable, Iterable, Optional, Union
 
 import numpy as np
 
-from ..runtime.errors import UGotMeError
-from ..server import protocol as P
+from ugotme.errors import UGotMeError
+from ugotme.wire import protocol as P
 from .compat_robot import CompatReply, CompatRobot
 from .executor import ExpressionExecutor, HeadTurner, LoggingExecutor
 from .link import NativeLink

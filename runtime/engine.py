@@ -60,7 +60,7 @@ from .results import StageTimings, TurnResult
 from .ring_buffer import FrameRing
 from .speculation import Speculation
 from .text import Turn, render
-from .text_input import check_text
+from ugotme.text_check import check_text
 from .turn_faces import TurnFaceRequest, face_notes, turn_faces
 from .turn_path import TurnPath
 from .turn_window import finite_seconds, turn_window

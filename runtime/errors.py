@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from ugotme.errors import ProtocolError, TextInputError, UGotMeError
 
-class UGotMeError(Exception):
-    """Base class of every error this package raises on purpose."""
+__all__ = ["UGotMeError", "ManifestError", "FrameDecodeError", "TextInputError", "TurnError", "ProtocolError"]
 
 
 class ManifestError(UGotMeError, ValueError):
@@ -15,13 +15,5 @@ class FrameDecodeError(UGotMeError, ValueError):
     """Frame bytes could not be decoded (corrupt or truncated JPEG, wrong raw size, bad format)."""
 
 
-class TextInputError(UGotMeError, ValueError):
-    """Text from outside holds a lone surrogate or a refused control character (runtime/text_input.py)."""
-
-
 class TurnError(UGotMeError, ValueError):
     """A dialogue turn is invalid (empty or oversized text, bad timestamps)."""
-
-
-class ProtocolError(UGotMeError, ValueError):
-    """A wire message is malformed (wrong parts, bad JSON, unknown type, oversized)."""

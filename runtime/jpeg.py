@@ -35,25 +35,19 @@ from typing import Optional, Union
 import cv2
 import numpy as np
 
+from ugotme.frame_formats import (DEFAULT_MAX_PIXELS, FORMAT_BGR8, FORMAT_JPEG, FORMAT_RGB8, FRAME_FORMATS,
+                                  MAX_SIDE, RAW_FORMATS)
+
 from .errors import FrameDecodeError
 
 log = logging.getLogger(__name__)
 
-FORMAT_JPEG = "jpeg"
-FORMAT_BGR8 = "bgr8"
-FORMAT_RGB8 = "rgb8"
-FRAME_FORMATS: tuple[str, ...] = (FORMAT_JPEG, FORMAT_BGR8, FORMAT_RGB8)
-RAW_FORMATS: tuple[str, ...] = (FORMAT_BGR8, FORMAT_RGB8)
 
 BGR = "BGR"
 RGB = "RGB"
 CHANNEL_ORDERS: tuple[str, ...] = (BGR, RGB)
 _CHANNEL_ORDER = {FORMAT_JPEG: BGR, FORMAT_BGR8: BGR, FORMAT_RGB8: RGB}
 
-# Largest frame side we accept (width and height alike), for every format.
-MAX_SIDE = 16384
-# Largest frame we decode by default, in pixels (8192 x 8192: 192 MiB once decoded to BGR).
-DEFAULT_MAX_PIXELS = 8192 * 8192
 
 _SOI = b"\xff\xd8"  # JPEG start-of-image marker
 _EOI = b"\xff\xd9"  # end-of-image marker

@@ -1,4 +1,4 @@
-"""Server subcommands: `ugotme serve`, `ugotme keys`, `ugotme demo`."""
+"""Server subcommands: `ugotme serve`, `ugotme keys`."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 from ..runtime.errors import UGotMeError
 from ..runtime.jpeg import DEFAULT_MAX_PIXELS, MAX_SIDE
 from ..runtime.ring_buffer import DEFAULT_MAX_FRAME_BYTES
-from . import protocol as P
+from ugotme.wire import protocol as P
 from .compat import CLOCKS
 from .server import (COMPAT_CHOICES, COMPAT_FRAME_PORT, COMPAT_TURN_PORT, DEFAULT_FRAME_PORT,
                      DEFAULT_TURN_PORT, Server, ServerOptions, run_until_signal)
@@ -32,7 +32,6 @@ class ServeOptions:
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     _register_serve(sub)
     _register_keys(sub)
-    _register_demo(sub)
 
 
 def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -122,7 +121,7 @@ def _register_keys(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -
 
 
 def _keys(args: argparse.Namespace) -> int:
-    from .security import SecurityError, generate_keys  # noqa: PLC0415
+    from ugotme.wire.security import SecurityError, generate_keys
 
     try:
         written = generate_keys(args.out, args.client or ["robot"])
@@ -132,28 +131,6 @@ def _keys(args: argparse.Namespace) -> int:
     for path in written:
         sys.stdout.write(f"{path}\n")
     return 0
-
-
-def _register_demo(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
-    p = sub.add_parser("demo", help="the whole loop on this machine: server + robot client + a scripted dialogue",
-                       description="Builds the default bundle if missing (~/.cache/ugotme/default-bundle; "
-                                   "rebuilt when the package ships other default weights than it was "
-                                   "built from), then streams a synthetic scene and a short dialogue "
-                                   "on loopback.")
-    p.add_argument("--bundle", type=Path, help="serve this bundle instead of the cached default one")
-    p.add_argument("--compat", action="store_true",
-                   help="use the HumanoidVLE-compatible wire instead of the native protocol")
-    p.set_defaults(func=_demo)
-
-
-def _demo(args: argparse.Namespace) -> int:
-    from .demo import DemoOptions, run_demo  # noqa: PLC0415
-
-    try:
-        return run_demo(DemoOptions(bundle=args.bundle, compat=args.compat))
-    except (UGotMeError, RuntimeError) as exc:
-        log.error("demo failed: %s", exc)
-        return 1
 
 
 __all__ = ["register", "ServeOptions", "serve_options"]

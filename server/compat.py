@@ -12,65 +12,23 @@ ignored, as the reference server does. Replies are ``[identity, b"1", animation]
 from __future__ import annotations
 
 import logging
-import math
 import time
-from dataclasses import dataclass
 from typing import Any, Optional, Sequence
 
-from ..runtime.errors import FrameDecodeError, TextInputError, TurnError
-from ..runtime.jpeg import FORMAT_JPEG
-from ..runtime.text_input import check_text
-from . import protocol as P
+from ugotme.frame_formats import FORMAT_JPEG
+
+from ..runtime.errors import FrameDecodeError, TurnError
+from ..wire import protocol as P
+from ..wire.compat import (CODE_SUCCESS, FAIL_REPLY, RESET_UTTERANCE, SILENT_REPLY, CompatRequest,
+                           parse_request)
 from .engine_api import EngineLike
 from .stats import ServerStats
 from .worker import TurnWorker
 
 log = logging.getLogger(__name__)
 
-RESET_UTTERANCE = "ameca starts new dialogue"
-CODE_SUCCESS = b"1"
-CODE_FAIL = b"2"
-FAIL_REPLY = [CODE_FAIL, b"None"]
-SILENT_REPLY = [CODE_SUCCESS, b""]
-REQUEST_PARTS = 5  # after the ROUTER identity
 COMPAT_STREAM = "humanoidvle"  # frame_id under which compat frames are counted
 CLOCKS = ("arrival", "robot")
-
-
-@dataclass(frozen=True)
-class CompatRequest:
-    task: str
-    utterance: str
-    ts_end: float
-    duration: float
-    from_robot: bool
-    arrival: float  # time.time() when the request reached the server
-
-
-def parse_request(body: Sequence[bytes], arrival: float) -> CompatRequest:
-    """``[task, utterance, ts_end, duration, from_ameca]`` -> CompatRequest; MessageError otherwise.
-    Checked in this order: part count, UTF-8, utterance length, utterance characters (as the
-    native protocol's strings: runtime.text_input), the numbers."""
-    if len(body) != REQUEST_PARTS:
-        raise P.MessageError(P.ERR_BAD_PARTS, f"expected {REQUEST_PARTS} parts after the identity, "
-                             f"got {len(body)}")
-    try:
-        task, utterance, ts_end, duration, from_ameca = (bytes(b).decode("utf-8") for b in body)
-    except UnicodeDecodeError as exc:
-        raise P.MessageError(P.ERR_BAD_ENCODING, f"part is not UTF-8: {exc}") from exc
-    if len(utterance) > P.MAX_TEXT_CHARS:
-        raise P.MessageError(P.ERR_OVERSIZED, f"utterance of {len(utterance)} chars")
-    try:
-        check_text(utterance, "utterance")
-    except TextInputError as exc:
-        raise P.MessageError(P.ERR_BAD_FIELD, str(exc)) from exc
-    try:
-        end, dur, robot = float(ts_end), float(duration), int(from_ameca)
-    except ValueError as exc:
-        raise P.MessageError(P.ERR_BAD_FIELD, f"ts_end/duration/from_ameca: {exc}") from exc
-    if not (math.isfinite(end) and math.isfinite(dur)) or dur < 0:
-        raise P.MessageError(P.ERR_BAD_FIELD, f"ts_end {ts_end[:32]!r} / duration {duration[:32]!r}")
-    return CompatRequest(task, utterance, end, dur, robot > 0, arrival)
 
 
 class CompatHandler:

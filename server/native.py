@@ -14,8 +14,8 @@ from typing import Any, Callable, Optional, Sequence
 
 from ..runtime.errors import FrameDecodeError, TurnError
 from ..runtime.results import TurnResult
-from ..runtime.text_input import scrub
-from . import protocol as P
+from ugotme.text_check import scrub
+from ugotme.wire import protocol as P
 from .engine_api import EngineLike
 from .stats import ServerStats
 from .worker import TurnWorker

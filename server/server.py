@@ -24,11 +24,11 @@ import zmq
 from .. import __version__
 from ..runtime.jpeg import FRAME_FORMATS
 from ..runtime.manifest import LABELS
-from . import protocol as P
+from ugotme.wire import protocol as P
 from .compat import CLOCKS, CompatHandler
 from .engine_api import EngineLike
 from .native import NativeHandler
-from .security import SecurityError, ServerCurve, check_bind, is_loopback, secure_server_socket, \
+from ugotme.wire.security import SecurityError, ServerCurve, check_bind, is_loopback, secure_server_socket, \
     start_authenticator
 from .stats import ServerStats
 from .worker import TurnWorker

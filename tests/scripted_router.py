@@ -10,7 +10,7 @@ from typing import Callable, Optional
 
 import zmq
 
-from ugotme.server import protocol as P
+from ugotme.wire import protocol as P
 
 # request -> the reply bodies to send for it (each a list of parts), in order
 NEUTRAL = "Chat Expressions.dir/Chat_G2_Neutral.project"

@@ -13,8 +13,8 @@ import zmq
 
 from fake_engine import FakeEngine, animation_for
 from ugotme.robot_client.compat_robot import CompatRobot, CompatRobotOptions
-from ugotme.server import protocol as P
-from ugotme.server.compat import RESET_UTTERANCE
+from ugotme.wire import protocol as P
+from ugotme.wire.compat import RESET_UTTERANCE
 from ugotme.server.server import Server, ServerOptions
 
 pytestmark = pytest.mark.timeout(60)

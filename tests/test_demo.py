@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from fake_engine import FakeEngine
-from ugotme.server.demo import DIALOGUE, DemoOptions, default_bundle_dir, run_demo
+from ugotme.demo import DIALOGUE, DemoOptions, default_bundle_dir, run_demo
 
 HUMAN_TURNS = sum(1 for t in DIALOGUE if not t.robot and not t.reset)
 
@@ -82,7 +82,7 @@ def test_missing_bundle_is_built_with_the_default_export(monkeypatch: pytest.Mon
     import ugotme.export.bundle_writer as bw
     from stubs.make_stub_bundle import make_stub_bundle
     from ugotme.runtime.manifest import DEFAULT_WEIGHTS_KEY, Manifest, sha256_file
-    from ugotme.server.demo import ensure_bundle, shipped_default_weights
+    from ugotme.demo import ensure_bundle, shipped_default_weights
 
     weights = shipped_default_weights()
     assert weights is not None and weights.name == "vl2e_default.pt"  # the committed default

@@ -28,8 +28,8 @@ from hypothesis import strategies as st
 
 from ugotme.runtime.engine import Engine, EngineOptions
 from ugotme.runtime.errors import TurnError
-from ugotme.server import compat as C
-from ugotme.server import protocol as P
+from ugotme.wire import compat as C
+from ugotme.wire import protocol as P
 from ugotme.server.server import Server, ServerOptions
 
 pytestmark = pytest.mark.timeout(300)

@@ -16,7 +16,7 @@ pytest.importorskip("onnx")  # only to write the stub bundle, in this (parent) p
 from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
 
 FORBIDDEN = ("torch", "onnx", "transformers")
-PACKAGES = ("ugotme.runtime", "ugotme.server", "ugotme.robot_client")
+PACKAGES = ("ugotme.runtime", "ugotme.server", "ugotme.robot_client", "ugotme.wire")
 
 CHILD = textwrap.dedent("""
     import importlib, json, pkgutil, sys
@@ -53,3 +53,29 @@ def test_runtime_server_client_stay_torch_free(tmp_path):
     assert report["emotion"] is not None
     assert report["failed"] == {}, f"modules that failed to import: {report['failed']}"
     assert set(PACKAGES) <= set(report["imported"])
+
+
+# Who may import whom, in a fresh interpreter: the wire protocol stands below both ends, the robot
+# client never loads the server or the runtime, the runtime never loads the server or the wire.
+LAYERS = {"ugotme.wire": ("ugotme.runtime", "ugotme.server", "ugotme.robot_client", "ugotme.export"),
+          "ugotme.robot_client": ("ugotme.runtime", "ugotme.server", "ugotme.export"),
+          "ugotme.runtime": ("ugotme.server", "ugotme.robot_client", "ugotme.wire", "ugotme.export")}
+
+LAYER_CHILD = textwrap.dedent("""
+    import importlib, json, pkgutil, sys
+    pkg = sys.argv[1]
+    mod = importlib.import_module(pkg)
+    for info in pkgutil.walk_packages(mod.__path__, pkg + "."):
+        importlib.import_module(info.name)
+    print(json.dumps(sorted(m for m in sys.modules if m.startswith("ugotme."))))
+""")
+
+
+@pytest.mark.parametrize("package", sorted(LAYERS))
+def test_layers_import_only_what_is_below_them(package):
+    proc = subprocess.run([sys.executable, "-c", LAYER_CHILD, package], capture_output=True, text=True,
+                          timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    loaded = json.loads(proc.stdout.strip().splitlines()[-1])
+    above = [m for m in loaded if m.startswith(LAYERS[package])]
+    assert above == [], f"{package} loads {above}"

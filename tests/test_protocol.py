@@ -8,7 +8,7 @@ import pytest
 
 from ugotme.runtime.errors import ProtocolError
 from ugotme.runtime.manifest import LABELS
-from ugotme.server import protocol as P
+from ugotme.wire import protocol as P
 
 JPEG_BYTES = b"\xff\xd8fake-jpeg\xff\xd9"
 
@@ -147,14 +147,9 @@ def _frame(**fields: object) -> bytes:
     ([_turn(text="c1 \x85")], P.ERR_BAD_FIELD),
     ([_turn(speaker="Ann\udc80")], P.ERR_BAD_FIELD),
     ([_turn(text="a" * (P.MAX_TEXT_CHARS + 1))], P.ERR_OVERSIZED),
-    ([_frame(format="png"), b"x"], P.ERR_BAD_FRAME),
     ([_frame(format=None), b"x"], P.ERR_BAD_FIELD),  # required: no default on the wire
     ([_frame(frame_id=None), b"x"], P.ERR_BAD_FIELD),
     ([_frame(frame_id="cam\udc80"), b"x"], P.ERR_BAD_FIELD),
-    ([_frame(format="bgr8"), b"xxx"], P.ERR_BAD_FRAME),
-    ([_frame(format="rgb8", width=2, height=2), b"x" * 11], P.ERR_BAD_FRAME),
-    ([_frame(format="rgb8", width=16385, height=1), b"x" * 3 * 16385], P.ERR_BAD_FRAME),
-    ([_frame(), b""], P.ERR_BAD_FRAME),
     ([_frame(seq=-1), b"x"], P.ERR_BAD_FIELD),
     ([_frame(seq=2**64), b"x"], P.ERR_BAD_FIELD),
     ([_frame(seq=2**63), b"x"], P.ERR_BAD_FIELD),
@@ -216,3 +211,26 @@ def test_documented_keys_match_the_decoder() -> None:
     for cls in (P.Frame, P.Turn, P.TurnReply, P.UtteranceStart, P.Info, P.Stats, P.Error):
         wire = {name: optional for name, _, optional in P._wire_fields(cls)}
         assert tables.get(cls.TYPE) == wire, cls.TYPE
+
+
+# Frame content is judged once, by the runtime's frame check where the frame enters the engine
+# (runtime/ring_buffer.py, runtime/jpeg.py): the wire carries these, the ring refuses them.
+FRAME_CONTENT_CASES = [
+    dict(fmt="png", data=b"x"), dict(fmt="bgr8", data=b"xxx"),
+    dict(fmt="rgb8", width=2, height=2, data=b"x" * 11),
+    dict(fmt="rgb8", width=16385, height=1, data=b"x" * 3 * 16385), dict(fmt="jpeg", data=b""),
+]
+
+
+@pytest.mark.parametrize("case", FRAME_CONTENT_CASES)
+def test_frame_content_is_carried_by_the_wire_and_refused_by_the_runtime(case):
+    from ugotme.runtime.errors import FrameDecodeError
+    from ugotme.runtime.ring_buffer import FrameRing
+
+    header = _frame(format=case["fmt"], width=case.get("width"), height=case.get("height"))
+    msg = P.decode([header, case["data"]])
+    assert isinstance(msg, P.Frame) and bytes(msg.data) == case["data"]
+    ring = FrameRing(capacity=2, max_bytes_per_slot=1 << 17)
+    with pytest.raises(FrameDecodeError):
+        ring.push(msg.data, msg.stamp, msg.seq, msg.format, msg.width, msg.height)
+    assert ring.refused == 1 and len(ring) == 0

@@ -22,7 +22,7 @@ from ugotme.robot_client.script import ScriptError, ScriptTurn, load_script, par
 from ugotme.robot_client.sources import FolderSource, SceneSource, SourceError, VideoSource, open_source
 from ugotme.robot_client.streamer import FrameStreamer, StreamOptions
 from ugotme.runtime.errors import UGotMeError
-from ugotme.server import protocol as P
+from ugotme.wire import protocol as P
 from ugotme.server.server import Server, ServerOptions
 
 pytestmark = pytest.mark.timeout(60)

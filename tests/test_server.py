@@ -19,8 +19,8 @@ import zmq
 
 from fake_engine import FakeEngine
 from ugotme.robot_client.link import LinkOptions, NativeLink, RequestError, RequestTimeout
-from ugotme.server import protocol as P
-from ugotme.server.security import ClientCurve, SecurityError, generate_keys
+from ugotme.wire import protocol as P
+from ugotme.wire.security import ClientCurve, SecurityError, generate_keys
 from ugotme.server.server import Server, ServerOptions, run_until_signal
 
 pytestmark = pytest.mark.timeout(60)
@@ -294,10 +294,12 @@ def test_malformed_frames_are_counted_and_dropped(server: Server, engine: FakeEn
         assert wait_for(lambda: engine.stats().frames_decoded == 1 and engine.stats().decode_errors == 2)
         stats = lk.stats()
         assert stats.frames_received == 3  # two corrupt JPEGs stored, found at decode; one good
-        assert stats.decode_errors == 2 + 1  # engine's two + the wrong raw size rejected here
+        assert stats.decode_errors == 2 + 1  # engine's two + the wrong raw size refused at push
         assert stats.errors == {P.ERR_BAD_JSON: 1, P.ERR_BAD_PARTS: 2, P.ERR_UNKNOWN_TYPE: 2,
                                 P.ERR_BAD_FRAME: 1, P.ERR_BAD_FIELD: 2}
-        assert stats.engine["frames_received"] == 3  # nothing refused here reached the engine
+        # the wire refused the malformed headers; the frame content (raw size) is judged once, by
+        # the engine's frame check where the frame enters: offered there, and refused
+        assert stats.engine["frames_received"] == 4
     finally:
         lk.close()
         push.close()
@@ -411,7 +413,7 @@ def test_curve_accepts_known_clients_and_rejects_others(keys: Path, jpeg: bytes)
 def test_non_loopback_bind_needs_keys_or_insecure(keys: Path, caplog: pytest.LogCaptureFixture) -> None:
     with pytest.raises(SecurityError, match="--insecure"):
         Server(FakeEngine(), ServerOptions(host="0.0.0.0", frame_port=0, turn_port=0)).start()
-    with caplog.at_level(logging.WARNING, logger="ugotme.server.security"):
+    with caplog.at_level(logging.WARNING, logger="ugotme.wire.security"):
         srv = Server(FakeEngine(), ServerOptions(host="0.0.0.0", frame_port=0, turn_port=0,
                                                  insecure=True, poll_ms=20)).start()
         srv.stop()

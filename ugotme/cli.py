@@ -16,8 +16,9 @@ _COMMAND_MODULES = (
     "ugotme.export.cli",        # export
     "ugotme.export.train_cli",  # train, extract-faces, eval
     "ugotme.runtime.cli",       # detect, infer
-    "ugotme.server.cli",        # serve, keys, demo
+    "ugotme.server.cli",        # serve, keys
     "ugotme.robot_client.cli",  # robot
+    "ugotme.demo_cli",          # demo
     "ugotme.bench.cli",         # bench
 )
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import re
 
-from .errors import TextInputError
+from ugotme.errors import TextInputError
 
 ALLOWED_CONTROLS = "\t\n\r"
 _REFUSED = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f\ud800-\udfff]")

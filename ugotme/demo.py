@@ -14,19 +14,19 @@ from typing import Callable, Optional, TextIO
 
 import numpy as np
 
-from ..robot_client.compat_robot import CompatRobot, CompatRobotOptions
-from ..robot_client.executor import LoggingExecutor
-from ..robot_client.link import LinkOptions, NativeLink
-from ..robot_client.robot import RobotClient, RobotReport, TurnOutcome
-from ..robot_client.scene import SceneOptions
-from ..robot_client.script import ScriptTurn
-from ..robot_client.sources import SceneSource
-from ..robot_client.streamer import StreamOptions
-from ..runtime.errors import UGotMeError
-from ..runtime.manifest import DEFAULT_WEIGHTS_KEY, DEFAULT_WEIGHTS_RELPATH, MANIFEST_NAME, Manifest, sha256_file
-from . import protocol as P
-from .engine_api import EngineLike, load_engine
-from .server import Server, ServerOptions
+from ugotme.robot_client.compat_robot import CompatRobot, CompatRobotOptions
+from ugotme.robot_client.executor import LoggingExecutor
+from ugotme.robot_client.link import LinkOptions, NativeLink
+from ugotme.robot_client.robot import RobotClient, RobotReport, TurnOutcome
+from ugotme.robot_client.scene import SceneOptions
+from ugotme.robot_client.script import ScriptTurn
+from ugotme.robot_client.sources import SceneSource
+from ugotme.robot_client.streamer import StreamOptions
+from ugotme.runtime.errors import UGotMeError
+from ugotme.runtime.manifest import DEFAULT_WEIGHTS_KEY, DEFAULT_WEIGHTS_RELPATH, MANIFEST_NAME, Manifest, sha256_file
+from ugotme.wire import protocol as P
+from ugotme.server.engine_api import EngineLike, load_engine
+from ugotme.server.server import Server, ServerOptions
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ def ensure_bundle(path: Optional[Path], out: TextIO) -> Path:
         out.write(f"Building the default bundle in {path} (once; needs the export extra) ...\n")
     out.flush()
     try:
-        from ..export.bundle_writer import ExportOptions, build_bundle  # noqa: PLC0415 (torch)
+        from ugotme.export.bundle_writer import ExportOptions, build_bundle  # torch: only when building
     except ImportError as exc:
         raise RuntimeError(f"no bundle at {path} and the exporter is not installed ({exc}); "
                            "install the export extra or pass --bundle DIR") from exc

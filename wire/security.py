@@ -26,7 +26,7 @@ import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 
-from ..runtime.errors import UGotMeError
+from ugotme.errors import UGotMeError
 
 log = logging.getLogger(__name__)
 

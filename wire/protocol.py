@@ -12,7 +12,9 @@ JSON, version, type, part count, then the keys in field order, then value ranges
 optional on the wire exactly when its field is ``Optional`` (absent or null means None); the
 Python defaults of other fields are for writers only. Integers must fit in a signed 64-bit
 integer; strings must be well-formed Unicode without control characters other than TAB, LF, CR
-(``runtime.text_input``).
+(``ugotme.text_check``). A frame's payload is carried, not judged: the runtime's one frame check
+(format, sides, pixels, raw size) runs where the frame enters the engine. This module imports
+nothing of the runtime or the server, so both ends use it.
 """
 
 from __future__ import annotations
@@ -26,9 +28,9 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Collection, Optional, Sequence, Union
 
-from ..runtime.errors import ProtocolError, TextInputError
-from ..runtime.jpeg import FORMAT_JPEG, FRAME_FORMATS, MAX_SIDE, RAW_FORMATS
-from ..runtime.text_input import check_text
+from ugotme.errors import ProtocolError, TextInputError
+from ugotme.frame_formats import FORMAT_JPEG
+from ugotme.text_check import check_text
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 8 * 1024 * 1024  # one message, all parts (a 1280x720 bgr8 frame is 2.7 MiB)
@@ -136,21 +138,6 @@ class Frame(Message):
     def validate(self) -> None:
         if self.seq < 0:
             raise MessageError(ERR_BAD_FIELD, f"frame.seq {self.seq} < 0")
-        if self.format not in FRAME_FORMATS:
-            raise MessageError(ERR_BAD_FRAME, f"format {self.format!r} not in {FRAME_FORMATS}")
-        for name in ("width", "height"):
-            value = getattr(self, name)
-            if value is not None and not 0 < value <= MAX_SIDE:
-                raise MessageError(ERR_BAD_FRAME, f"{name} {value} outside 1..{MAX_SIDE}")
-        size = _nbytes(self.data)
-        if size == 0:
-            raise MessageError(ERR_BAD_FRAME, "empty payload")
-        if self.format in RAW_FORMATS:
-            if self.width is None or self.height is None:
-                raise MessageError(ERR_BAD_FRAME, f"{self.format} frames need width and height")
-            if size != self.width * self.height * 3:
-                raise MessageError(ERR_BAD_FRAME, f"{self.format} {self.width}x{self.height} needs "
-                                   f"{self.width * self.height * 3} bytes, got {size}")
 
 
 @dataclass
