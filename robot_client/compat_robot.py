@@ -14,6 +14,7 @@ import zmq
 
 from ugotme.errors import TextInputError, UGotMeError
 from ugotme.text_check import check_text
+from ugotme.wire.endpoints import bind_tcp
 from ugotme.wire.compat import CODE_FAIL, CODE_SUCCESS, RESET_UTTERANCE
 
 log = logging.getLogger(__name__)
@@ -59,8 +60,8 @@ class CompatRobot:
         for sock in (self._pub, self._dealer):
             sock.linger = 0
         self._pub.sndhwm = 10
-        self.frame_port = _bind(self._pub, opts.host, opts.frame_port)
-        self.turn_port = _bind(self._dealer, opts.host, opts.turn_port)
+        self.frame_port = bind_tcp(self._pub, opts.host, opts.frame_port)
+        self.turn_port = bind_tcp(self._dealer, opts.host, opts.turn_port)
         self.frames_sent = 0
         self.frames_dropped = 0
         self.replies_corrupt = 0  # replies that were not [code, animation] (see send_raw)
@@ -129,11 +130,3 @@ def parse_reply(parts: list[bytes]) -> CompatReply:
     except (UnicodeDecodeError, TextInputError) as exc:
         raise CompatReplyError(f"animation is not clean UTF-8 text: {exc}") from exc
     return CompatReply(code, animation)
-
-
-def _bind(sock: zmq.Socket, host: str, port: int) -> int:
-    if port == 0:
-        sock.bind(f"tcp://{host}:*")
-        return int(sock.getsockopt_string(zmq.LAST_ENDPOINT).rsplit(":", 1)[1])
-    sock.bind(f"tcp://{host}:{port}")
-    return port

@@ -22,6 +22,7 @@ import zmq
 
 from ugotme.errors import UGotMeError
 from ugotme.wire import protocol as P
+from ugotme.wire.endpoints import tcp_endpoint
 from ugotme.wire.security import ClientCurve, secure_client_socket
 
 log = logging.getLogger(__name__)
@@ -76,8 +77,8 @@ class NativeLink:
                 secure_client_socket(sock, opts.curve)
         self._push.sndhwm = opts.send_hwm
         self._push.setsockopt(zmq.IMMEDIATE, 1)  # queue only on live connections: no stale frames
-        self._push.connect(f"tcp://{opts.host}:{opts.frame_port}")
-        self._dealer.connect(f"tcp://{opts.host}:{opts.turn_port}")
+        self._push.connect(tcp_endpoint(opts.host, opts.frame_port))
+        self._dealer.connect(tcp_endpoint(opts.host, opts.turn_port))
         self._ids = itertools.count(1)
         self._seq = itertools.count(0)
         self.frames_sent = 0

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Union
 
-from ugotme.strict_json import decode
+from ugotme.strict_json import Rules, decode
 
 from .errors import ManifestError
 
@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
+MANIFEST_RULES = Rules(finite=False)  # a gate's measured value may be inf or NaN
 
 # Label order as in the reference training code (DESIGN.md section 2).
 LABELS: tuple[str, ...] = ("neutral", "surprise", "fear", "sadness", "joy", "disgust", "anger")
@@ -290,7 +291,7 @@ class Manifest:
         if version != FORMAT_VERSION:
             raise ManifestError(
                 f"manifest format_version {version!r} is not supported (this runtime reads {FORMAT_VERSION})")
-        manifest = decode(cls, data, "manifest", ManifestError, finite=False)
+        manifest = decode(cls, data, "manifest", ManifestError, MANIFEST_RULES)
         manifest.validate()
         return manifest
 

@@ -25,8 +25,10 @@ from .. import __version__
 from ..runtime.jpeg import FRAME_FORMATS
 from ..runtime.manifest import LABELS
 from ugotme.wire import protocol as P
+from ugotme.wire.endpoints import bind_tcp, tcp_endpoint
 from .compat import CLOCKS, CompatHandler
 from .engine_api import EngineLike
+from .handler import Handler
 from .native import NativeHandler
 from ugotme.wire.security import SecurityError, ServerCurve, check_bind, is_loopback, secure_server_socket, \
     start_authenticator
@@ -130,9 +132,9 @@ class Server:
             self._teardown()
             raise
         self._worker = TurnWorker(ctx, reply_endpoint, self.stats, poll_s=opts.poll_ms / 1000.0)
+        handler: Handler
         if self.mode == MODE_NATIVE:
-            handler: Any = NativeHandler(self.engine, self.stats, self._worker, self.info,
-                                         opts.max_message_bytes)
+            handler = NativeHandler(self.engine, self.stats, self._worker, self.info, opts.max_message_bytes)
         else:
             handler = CompatHandler(self.engine, self.stats, self._worker, opts.compat_clock,
                                     opts.max_message_bytes)
@@ -164,13 +166,13 @@ class Server:
             if self._curve is not None:
                 secure_server_socket(frames, self._curve)
                 secure_server_socket(router, self._curve)
-            self.frame_port = _bind(frames, opts.host, opts.frame_port)
-            self.turn_port = _bind(router, opts.host, opts.turn_port)
+            self.frame_port = bind_tcp(frames, opts.host, opts.frame_port)
+            self.turn_port = bind_tcp(router, opts.host, opts.turn_port)
         else:
             frames.setsockopt(zmq.CONFLATE, 1)  # keep only the newest frame if we ever lag
             frames.setsockopt(zmq.SUBSCRIBE, b"")
-            frames.connect(f"tcp://{_host(opts.robot_host)}:{opts.robot_frame_port}")
-            router.connect(f"tcp://{_host(opts.robot_host)}:{opts.robot_turn_port}")
+            frames.connect(tcp_endpoint(opts.robot_host, opts.robot_frame_port))
+            router.connect(tcp_endpoint(opts.robot_host, opts.robot_turn_port))
             self.frame_port, self.turn_port = opts.robot_frame_port, opts.robot_turn_port
         return frames, router
 
@@ -313,20 +315,6 @@ def _failure(failure_reply: Callable[[list[bytes]], list[bytes]],
     except Exception:  # noqa: BLE001 - the router thread must survive its handler
         log.exception("no failure reply could be built; the request goes unanswered")
         return None
-
-
-def _host(host: str) -> str:
-    return f"[{host}]" if ":" in host and not host.startswith("[") else host
-
-
-def _bind(sock: zmq.Socket, host: str, port: int) -> int:
-    """Bind tcp://host:port (0: a free port) and return the port bound."""
-    if port == 0:
-        sock.bind(f"tcp://{_host(host)}:*")
-        endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
-        return int(endpoint.rsplit(":", 1)[1])
-    sock.bind(f"tcp://{_host(host)}:{port}")
-    return port
 
 
 def run_until_signal(server: Server, poll_s: float = 0.5,

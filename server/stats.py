@@ -11,6 +11,8 @@ from typing import Any, Optional
 
 import numpy as np
 
+from ugotme.wire.protocol import ErrorCode
+
 
 def percentiles(values_ms: "list[float]") -> dict[str, float]:
     """p50/p95/p99/mean/max of ``values_ms`` (milliseconds) and their count; zeros when empty."""
@@ -54,12 +56,12 @@ class ServerStats:
             # A seq at or below the last one means the sender restarted: start counting afresh.
             self._last_seq[frame_id] = seq
 
-    def error(self, code: str, frame: bool = False) -> None:
+    def error(self, code: ErrorCode, frame: bool = False) -> None:
         """One malformed or failed message; ``frame``: it came on the frame socket (a frame whose
-        payload is unusable, code "bad_frame", also counts as a decode error)."""
+        payload is unusable, ErrorCode.BAD_FRAME, also counts as a decode error)."""
         with self._lock:
             self.errors[code] += 1
-            if frame and code == "bad_frame":
+            if frame and code == ErrorCode.BAD_FRAME:
                 self.frames_rejected += 1
 
     def queued(self, delta: int) -> None:

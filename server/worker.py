@@ -13,6 +13,8 @@ from typing import Callable, Optional, Sequence
 
 import zmq
 
+from ugotme.wire.protocol import ErrorCode
+
 from .stats import ServerStats
 
 log = logging.getLogger(__name__)
@@ -74,7 +76,7 @@ class TurnWorker:
                     body = job.run(job.received)  # jobs turn expected errors into error replies
                 except Exception:  # noqa: BLE001 - a bug in one job must not stop the worker
                     log.exception("turn job failed unexpectedly; answering with the fallback reply")
-                    self._stats.error("internal")
+                    self._stats.error(ErrorCode.INTERNAL)
                     body = job.fallback
                 out.send_multipart(job.envelope + body)
         finally:

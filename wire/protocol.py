@@ -20,6 +20,7 @@ nothing of the runtime or the server, so both ends use it.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import functools
 import json
 import math
@@ -29,6 +30,8 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Collection, Optional, Sequence, Union
 
 from ugotme.errors import ProtocolError, TextInputError
+from ugotme.strict_json import Rules
+from ugotme.strict_json import decode as strict_decode
 from ugotme.frame_formats import FORMAT_JPEG
 from ugotme.text_check import check_text
 
@@ -43,19 +46,39 @@ INT_MIN, INT_MAX = -(2**63), 2**63 - 1  # every integer on the wire fits a signe
 ZMQ_MAXMSGSIZE_FACTOR = 4
 ZMQ_MAXMSGSIZE = ZMQ_MAXMSGSIZE_FACTOR * MAX_MESSAGE_BYTES
 
-ERR_BAD_PARTS = "bad_parts"  # wrong number of multipart parts
-ERR_OVERSIZED = "oversized"  # message or header over the limits
-ERR_BAD_ENCODING = "bad_encoding"  # header or text not UTF-8
-ERR_BAD_JSON = "bad_json"  # header not a JSON object
-ERR_BAD_VERSION = "unsupported_version"
-ERR_UNKNOWN_TYPE = "unknown_type"
-ERR_BAD_FIELD = "bad_field"  # a field missing, of the wrong type or out of range
-ERR_BAD_FRAME = "bad_frame"  # frame payload inconsistent with its header, or undecodable
-ERR_BAD_TURN = "bad_turn"  # the engine refused the turn (empty text, bad times)
-ERR_INTERNAL = "internal"  # unexpected server-side failure; the server keeps serving
-ERROR_CODES: tuple[str, ...] = (ERR_BAD_PARTS, ERR_OVERSIZED, ERR_BAD_ENCODING, ERR_BAD_JSON,
-                                ERR_BAD_VERSION, ERR_UNKNOWN_TYPE, ERR_BAD_FIELD, ERR_BAD_FRAME,
-                                ERR_BAD_TURN, ERR_INTERNAL)
+class ErrorCode(str, enum.Enum):
+    """The codes of ``error`` replies (and of the server's error counts); the value is the wire text."""
+
+    BAD_PARTS = "bad_parts"  # wrong number of multipart parts
+    OVERSIZED = "oversized"  # message or header over the limits
+    BAD_ENCODING = "bad_encoding"  # header or text not UTF-8
+    BAD_JSON = "bad_json"  # header not a JSON object
+    BAD_VERSION = "unsupported_version"
+    UNKNOWN_TYPE = "unknown_type"
+    BAD_FIELD = "bad_field"  # a field missing, of the wrong type or out of range
+    BAD_FRAME = "bad_frame"  # frame payload inconsistent with its header, or undecodable
+    BAD_TURN = "bad_turn"  # the engine refused the turn (empty text, bad times)
+    INTERNAL = "internal"  # unexpected server-side failure (our bug); the server keeps serving
+
+    def __str__(self) -> str:
+        return self.value
+
+    def __format__(self, spec: str) -> str:
+        return format(self.value, spec)
+
+
+# Short names for the codes (the same enum members).
+ERR_BAD_PARTS = ErrorCode.BAD_PARTS
+ERR_OVERSIZED = ErrorCode.OVERSIZED
+ERR_BAD_ENCODING = ErrorCode.BAD_ENCODING
+ERR_BAD_JSON = ErrorCode.BAD_JSON
+ERR_BAD_VERSION = ErrorCode.BAD_VERSION
+ERR_UNKNOWN_TYPE = ErrorCode.UNKNOWN_TYPE
+ERR_BAD_FIELD = ErrorCode.BAD_FIELD
+ERR_BAD_FRAME = ErrorCode.BAD_FRAME
+ERR_BAD_TURN = ErrorCode.BAD_TURN
+ERR_INTERNAL = ErrorCode.INTERNAL
+ERROR_CODES: tuple[str, ...] = tuple(c.value for c in ErrorCode)
 
 
 class MessageError(ProtocolError):
@@ -428,59 +451,11 @@ def _text(value: str, where: str, rid: Optional[int]) -> str:
 
 
 def _coerce(tp: Any, value: Any, where: str, rid: Optional[int]) -> Any:
-    """Check ``value`` (parsed JSON) against the annotation ``tp``; ints are accepted for floats.
-    Raises MessageError(ERR_BAD_FIELD); TypeError for an annotation this decoder does not know (a
-    bug here, not the peer's)."""
-    origin = typing.get_origin(tp)
-    if origin in (Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(args) == 1:
-            return _coerce(args[0], value, where, rid)
-        for arg in args:  # bytes | memoryview never reaches here (payload is not in the header)
-            try:
-                return _coerce(arg, value, where, rid)
-            except MessageError:
-                continue
-        raise MessageError(ERR_BAD_FIELD, f"{where}: {_show(value)} has the wrong type", rid)
-    if origin is list:
-        (arg,) = typing.get_args(tp)
-        if not isinstance(value, list):
-            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a list, got {_show(value)}", rid)
-        return [_coerce(arg, v, where, rid) for v in value]
-    if origin is dict:
-        _, vt = typing.get_args(tp)
-        if not isinstance(value, dict):
-            raise MessageError(ERR_BAD_FIELD, f"{where}: expected an object, got {_show(value)}", rid)
-        return {_text(k, f"{where} key", rid): _coerce(vt, v, f"{where}[{_show(k)}]", rid)
-                for k, v in value.items()}
-    if tp is Any:
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a number, got {_show(value)}", rid)
-        try:
-            number = float(value)
-        except OverflowError:  # a JSON integer beyond the float range
-            number = math.inf
-        if not math.isfinite(number):
-            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a finite number, got {_show(value)}", rid)
-        return number
-    if tp is int:
-        if type(value) is not int:
-            raise MessageError(ERR_BAD_FIELD, f"{where}: expected an integer, got {_show(value)}", rid)
-        if not INT_MIN <= value <= INT_MAX:
-            raise MessageError(ERR_BAD_FIELD, f"{where}: {_show(value)} does not fit a signed 64-bit "
-                               "integer", rid)
-        return value
-    if tp is str:
-        if type(value) is not str:
-            raise MessageError(ERR_BAD_FIELD, f"{where}: expected a string, got {_show(value)}", rid)
-        return _text(value, where, rid)
-    if tp is bool:
-        if type(value) is not bool:
-            raise MessageError(ERR_BAD_FIELD, f"{where}: expected true or false, got {_show(value)}", rid)
-        return value
-    raise TypeError(f"{where}: the decoder does not support the annotation {tp}")
+    """Check ``value`` (parsed JSON) against the annotation ``tp`` with the wire's rules (64-bit
+    integers, finite doubles, every string checked as text). Raises MessageError(ERR_BAD_FIELD);
+    TypeError for an annotation the walker does not know (our bug, not the peer's)."""
+    return strict_decode(tp, value, where, lambda message: MessageError(ERR_BAD_FIELD, message, rid),
+                         Rules(int_range=(INT_MIN, INT_MAX), check_str=lambda v, w: _text(v, w, rid), show=_show))
 
 
 def _plain(value: Any) -> Any:
@@ -503,7 +478,7 @@ def split_envelope(parts: Sequence[Any]) -> tuple[list[Any], list[Any]]:
 
 
 __all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE_BYTES", "MAX_HEADER_BYTES", "MAX_TEXT_CHARS", "INT_MIN",
-           "INT_MAX", "ZMQ_MAXMSGSIZE", "ZMQ_MAXMSGSIZE_FACTOR", "ERROR_CODES", "ERR_BAD_PARTS", "ERR_OVERSIZED",
+           "INT_MAX", "ZMQ_MAXMSGSIZE", "ZMQ_MAXMSGSIZE_FACTOR", "ERROR_CODES", "ErrorCode", "ERR_BAD_PARTS", "ERR_OVERSIZED",
            "ERR_BAD_ENCODING", "ERR_BAD_JSON", "ERR_BAD_VERSION", "ERR_UNKNOWN_TYPE", "ERR_BAD_FIELD",
            "ERR_BAD_FRAME", "ERR_BAD_TURN", "ERR_INTERNAL", "MessageError", "Message", "Frame",
            "Describe", "Info", "Turn", "TurnReply", "UtteranceStart", "UtteranceStarted", "Reset", "ResetDone", "StatsRequest", "Stats",
