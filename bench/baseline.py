@@ -32,9 +32,9 @@ from typing import Any, Iterator, Optional, Sequence
 import cv2
 import numpy as np
 
-from ..runtime.errors import UGotMeError
-from ..runtime.manifest import Manifest
-from ..runtime.text import pad_batch
+from ugotme.runtime.errors import UGotMeError
+from ugotme.runtime.manifest import Manifest
+from ugotme.runtime.text import pad_batch
 from .dialogue import DialogueText, tokens_of_length
 from .report import Row, latency_row
 from .stages import OrtStages, StageInputs
@@ -53,7 +53,7 @@ class BaselineUnavailable(UGotMeError, RuntimeError):
 
 def pin_torch_threads(threads: int) -> dict[str, int]:
     """torch.set_num_threads(threads) and one inter-op thread (where still allowed)."""
-    import torch  # noqa: PLC0415
+    import torch
 
     torch.set_num_threads(int(threads))
     try:
@@ -75,8 +75,8 @@ class TurnSplit:
 
 def _onnx_tensors(path: Path) -> tuple[Any, dict[str, np.ndarray]]:
     """The graph of an ONNX file and its constant tensors (initializers and Constant nodes) by name."""
-    import onnx  # noqa: PLC0415
-    from onnx import numpy_helper  # noqa: PLC0415
+    import onnx
+    from onnx import numpy_helper
 
     model = onnx.load(str(path))
     tensors = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
@@ -105,8 +105,8 @@ def load_face_encoder_from_onnx(encoder: Any, path: Path) -> None:
     1 - eps, so the scale is exactly 1); ``last_linear`` and ``last_bn`` are copied as they are.
     Raises BaselineUnavailable when the graph does not line up with the module.
     """
-    import torch  # noqa: PLC0415
-    from torch import nn  # noqa: PLC0415
+    import torch
+    from torch import nn
 
     graph, tensors = _onnx_tensors(path)
     convs = [n for n in graph.node if n.op_type == "Conv"]
@@ -146,7 +146,7 @@ class TorchBaseline:
     """The torch VL2E of a bundle plus TorchMTCNN (see the module docstring)."""
 
     def __init__(self, model: Any, manifest: Manifest, label: str) -> None:
-        from ..export.mtcnn_torch import TorchMTCNN  # noqa: PLC0415
+        from ugotme.export.mtcnn_torch import TorchMTCNN
 
         self.model = model.eval()
         self.manifest = manifest
@@ -158,9 +158,9 @@ class TorchBaseline:
     def from_bundle(cls, bundle_dir: Path, label: str, meld_dir: Optional[Path]) -> "TorchBaseline":
         """Rebuild the exporter's torch model for a default or paper-size bundle."""
         try:
-            import torch  # noqa: F401,PLC0415
+            import torch  # noqa: F401
 
-            from ..export.bundle_writer import ExportOptions, _load_source  # noqa: PLC0415
+            from ugotme.export.bundle_writer import ExportOptions, _load_source
         except ImportError as exc:
             raise BaselineUnavailable(f"the PyTorch baseline needs the export extra: {exc}") from exc
         manifest = Manifest.load(Path(bundle_dir))
@@ -169,7 +169,7 @@ class TorchBaseline:
             raise BaselineUnavailable(
                 f"bundle {manifest.bundle_name!r}: only the default and paper-size bundles can be rebuilt in "
                 "torch here (a checkpoint bundle's weights live in the user's checkpoint)")
-        from .dialogue import resolve_meld_dir  # noqa: PLC0415
+        from .dialogue import resolve_meld_dir
 
         meld_dir = resolve_meld_dir(meld_dir)  # the paper-size BPE is retrained from MELD train
         with tempfile.TemporaryDirectory(prefix="ugotme-baseline-") as tmp:
@@ -190,12 +190,12 @@ class TorchBaseline:
     # --- same weights? ----------------------------------------------------------------------
     def parity(self, ours: OrtStages, inputs: StageInputs) -> dict[str, float]:
         """Max |torch - onnx fp32| of text states, face embeddings and fusion logits on real inputs."""
-        import torch  # noqa: PLC0415
+        import torch
 
-        from ..runtime.face_encoder import FaceEncoder  # noqa: PLC0415
-        from ..runtime.fusion import Fusion, pad_faces  # noqa: PLC0415
-        from ..runtime.manifest import ROLE_FACE, ROLE_FUSION, ROLE_TEXT  # noqa: PLC0415
-        from ..runtime.text_encoder import TextEncoder  # noqa: PLC0415
+        from ugotme.runtime.face_encoder import FaceEncoder
+        from ugotme.runtime.fusion import Fusion, pad_faces
+        from ugotme.runtime.manifest import ROLE_FACE, ROLE_FUSION, ROLE_TEXT
+        from ugotme.runtime.text_encoder import TextEncoder
 
         m = self.manifest
         ids = tokens_of_length(ours.tokenizer, inputs.text, 32)
@@ -221,7 +221,7 @@ class TorchBaseline:
     # --- stage rows (torch side of each ours/torch pair) ---------------------------------------
     def stage_rows(self, inputs: StageInputs, plan: TimingPlan, text_lengths: Sequence[int],
                    face_batches: Sequence[int], tokenizer: Any) -> Iterator[Row]:
-        import torch  # noqa: PLC0415
+        import torch
 
         for name, images in inputs.images_bgr.items():
             rgbs = [np.ascontiguousarray(im[:, :, ::-1]) for im in images]
@@ -251,8 +251,8 @@ class TorchBaseline:
     def end_of_turn(self, jpegs: Sequence[bytes], ids: np.ndarray) -> tuple[np.ndarray, TurnSplit]:
         """One turn computed at its end. jpegs: the utterance's frames (JPEG bytes, first
         ``max_frames`` used); ids: (T,) int64 unpadded prompt. Returns (7,) logits and the split."""
-        import torch  # noqa: PLC0415
-        import torch.nn.functional as F  # noqa: PLC0415
+        import torch
+        import torch.nn.functional as F
 
         cfg = self.config
         face_cfg = self.manifest.face

@@ -12,7 +12,7 @@ import logging
 import cv2
 import numpy as np
 
-from ..robot_client.scene import Scene, SceneOptions
+from ugotme.robot_client.scene import Scene, SceneOptions
 
 log = logging.getLogger(__name__)
 

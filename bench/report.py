@@ -135,10 +135,10 @@ def write_json(path: Path, rows: Sequence[Row], meta: dict[str, Any]) -> None:
 
 def write_plot(path: Path, rows: Sequence[Row], title: str = "ugotme latency distributions") -> None:
     """Box plots of every latency row's samples (log-scale ms), one panel per group."""
-    import matplotlib  # noqa: PLC0415 (lazy: only `--plot` needs it)
+    import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
+    import matplotlib.pyplot as plt
 
     groups: dict[str, list[Row]] = {}
     for r in rows:

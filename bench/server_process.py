@@ -33,10 +33,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
                         format="%(asctime)s server %(levelname)s %(name)s: %(message)s")
 
-    import os  # noqa: PLC0415
+    import os
 
-    from ..runtime.engine import Engine, EngineOptions  # noqa: PLC0415
-    from ..server.server import Server, ServerOptions  # noqa: PLC0415
+    from ugotme.runtime.engine import Engine, EngineOptions
+    from ugotme.server.server import Server, ServerOptions
 
     engine = Engine.from_bundle(args.bundle, EngineOptions(precision=args.precision,
                                                            turn_threads=args.turn_threads,

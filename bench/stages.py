@@ -16,23 +16,23 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 import onnxruntime as ort
 
-from ..runtime.active_speaker import TrackOptions
-from ..runtime.bundle import check_graph
-from ..runtime.face_encoder import FaceEncoder
-from ..runtime.face_preprocess import FacePreprocessor, NeutralNormaliser
-from ..runtime.fusion import Fusion, pad_faces
-from ..runtime.jpeg import decode_frame
-from ..runtime.manifest import (ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET, ROLE_RNET, ROLE_TEXT,
+from ugotme.runtime.active_speaker import TrackOptions
+from ugotme.runtime.bundle import check_graph
+from ugotme.runtime.face_encoder import FaceEncoder
+from ugotme.runtime.face_preprocess import FacePreprocessor, NeutralNormaliser
+from ugotme.runtime.fusion import Fusion, pad_faces
+from ugotme.runtime.jpeg import decode_frame
+from ugotme.runtime.manifest import (ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET, ROLE_RNET, ROLE_TEXT,
                                 Manifest)
-from ..runtime.engine import EngineOptions
-from ..runtime.mtcnn import DetectorOptions, FaceDetector
-from ..runtime.policy import ExpressionPolicy
-from ..runtime.ring_buffer import FrameRing
-from ..runtime.sessions import SessionOptions, make_session
-from ..runtime.text import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch
-from ..runtime.text_encoder import TextEncoder
-from ..runtime.frame_store import FrameStore
-from ..runtime.speculation import Speculation
+from ugotme.runtime.engine import EngineOptions
+from ugotme.runtime.mtcnn import DetectorOptions, FaceDetector
+from ugotme.runtime.policy import ExpressionPolicy
+from ugotme.runtime.ring_buffer import FrameRing
+from ugotme.runtime.sessions import SessionOptions, make_session
+from ugotme.runtime.text import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch
+from ugotme.runtime.text_encoder import TextEncoder
+from ugotme.runtime.frame_store import FrameStore
+from ugotme.runtime.speculation import Speculation
 from .dialogue import DialogueText, tokens_of_length
 from .frames import SIZES, jpeg_frames
 from .report import Row, latency_row

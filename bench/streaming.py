@@ -76,7 +76,7 @@ class ServerProcess:
             os.close(fd)
             log_file = Path(name)
         self.log_file = Path(log_file)
-        self._log = open(self.log_file, "ab")  # noqa: SIM115 (closed in close())
+        self._log = open(self.log_file, "ab")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log)
         try:
             self.info = self._ready(start_timeout_s)
@@ -211,9 +211,9 @@ def _shares(a: _CpuSnap, b: _CpuSnap, tids: dict[str, int]) -> dict[str, float]:
 def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOptions,
                log_file: Optional[Path] = None) -> tuple[list[Row], dict[str, Any]]:
     """Start the server on ``bundle``, stream, send turns; returns rows and the raw figures."""
-    import psutil  # noqa: PLC0415 (bench extra)
+    import psutil
 
-    from ..robot_client.link import LinkOptions, NativeLink  # noqa: PLC0415
+    from ugotme.robot_client.link import LinkOptions, NativeLink
 
     frames = jpeg_frames(options.width, options.height, options.distinct_frames)
     size = f"{options.width}x{options.height}"
@@ -268,7 +268,7 @@ def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOpti
 
 
 def _plain(msg: Any) -> dict[str, Any]:
-    import dataclasses  # noqa: PLC0415
+    import dataclasses
 
     return {k: v for k, v in dataclasses.asdict(msg).items()}
 

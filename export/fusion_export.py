@@ -220,7 +220,7 @@ def _fusion_int8(spec: GraphSpec, bundle_dir: Path, fp32_file: Path, real: dict[
         quantize_dynamic(str(fp32_file), str(out), per_channel=True, weight_type=QuantType.QInt8,
                          extra_options={"MatMulConstBOnly": True, "DefaultTensorType": onnx.TensorProto.FLOAT})
         got = run_onnx(out, real)[0]
-    except Exception as exc:  # onnxruntime's quantizer raises assorted types
+    except Exception as exc:  # noqa: BLE001 - onnxruntime's quantizer raises assorted types
         out.unlink(missing_ok=True)
         spec.int8_status = f"rejected: dynamic quantization failed: {exc}"
         return

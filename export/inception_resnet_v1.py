@@ -211,6 +211,7 @@ def load_face_encoder_weights(model: InceptionResnetV1, path: Path) -> Inception
             return ", ".join(keys[:8]) + (f" (+{len(keys) - 8} more)" if len(keys) > 8 else "")
         raise WeightsFormatError(
             f"{path}: does not match InceptionResnetV1: missing [{few(missing)}], unexpected "
-            f"[{few(unexpected)}], shape mismatch [{few([f'{k} {tuple(state[k].shape)} != {tuple(own[k].shape)}' for k in bad_shape])}]")
+            f"[{few(unexpected)}], shape mismatch "
+            f"[{few([f'{k} {tuple(state[k].shape)} != {tuple(own[k].shape)}' for k in bad_shape])}]")
     model.load_state_dict(state, strict=True)
     return model.eval()

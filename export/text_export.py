@@ -215,7 +215,7 @@ def build_int8(fp32_path: Path, int8_path: Path, *, num_heads: int, hidden_size:
             quantize_dynamic(str(source), str(int8_path), per_channel=True, weight_type=QuantType.QInt8,
                              extra_options={"MatMulConstBOnly": True,
                                             "DefaultTensorType": onnx.TensorProto.FLOAT})
-        except Exception as exc:  # onnxruntime's quantizer raises assorted types
+        except Exception as exc:  # noqa: BLE001 - onnxruntime's quantizer raises assorted types
             int8_path.unlink(missing_ok=True)
             return Int8Outcome(False, f"rejected: dynamic quantization failed: {exc}", fused=fused)
     log.info("text_encoder int8: %.1f MB (%s)", int8_path.stat().st_size / 1e6, fused or "no fusion")
@@ -224,7 +224,7 @@ def build_int8(fp32_path: Path, int8_path: Path, *, num_heads: int, hidden_size:
     ref = run_onnx(fp32_path, feeds)[0]
     try:
         out = run_onnx(int8_path, feeds)[0]
-    except Exception as exc:  # the int8 file does not load or run
+    except Exception as exc:  # noqa: BLE001 - the int8 file does not load or run (onnxruntime's own types)
         return Int8Outcome(False, f"rejected: int8 graph does not run: {exc}", fused=fused)
     gates = int8_gates(out, ref, mask, what=f"{len(ids)} real MELD texts")
     ok = all(g.passed for g in gates)
@@ -257,7 +257,7 @@ def _fuse(fp32_path: Path, out_path: Path, *, num_heads: int, hidden_size: int) 
     try:
         opt = optimize_model(str(fp32_path), model_type="bert", num_heads=num_heads, hidden_size=hidden_size,
                              opt_level=0)
-    except Exception as exc:  # the optimizer raises assorted types on graphs it does not know
+    except Exception as exc:  # noqa: BLE001 - the optimizer raises assorted types on graphs it does not know
         log.warning("transformer fusion failed (%s); quantizing the unfused graph", exc)
         return fp32_path, ""
     stats = {k: v for k, v in opt.get_fused_operator_statistics().items() if v}

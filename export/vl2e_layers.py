@@ -83,7 +83,7 @@ class _ResidualNorm(nn.Module):
     def __init__(self, in_dim: int, hidden: int, dropout: float) -> None:
         super().__init__()
         self.dense = nn.Linear(in_dim, hidden)
-        self.LayerNorm = TFLayerNorm(hidden, VISION_LN_EPS)  # noqa: N815 (reference key name)
+        self.LayerNorm = TFLayerNorm(hidden, VISION_LN_EPS)
         self.dropout = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
@@ -287,8 +287,8 @@ class AdditiveAttention(nn.Module):
         super().__init__()
         self.query_vector = nn.Parameter(torch.randn(dim))
         self.value = nn.Linear(hidden, 1)
-        self.P = nn.Linear(dim, hidden)  # noqa: N815 (reference key names)
-        self.Q = nn.Linear(dim, hidden)  # noqa: N815
+        self.P = nn.Linear(dim, hidden)
+        self.Q = nn.Linear(dim, hidden)
         self.tanh = nn.Tanh()
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

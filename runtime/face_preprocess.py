@@ -146,7 +146,8 @@ class FacePreprocessor:
         if out is None:
             out = np.empty((n, *self.shape), np.float32)
         elif out.ndim != 4 or out.shape[1:] != self.shape or out.shape[0] < n or out.dtype != np.float32:
-            raise ValueError(f"out must be (>= {n}, {', '.join(map(str, self.shape))}) float32, got {out.shape} {out.dtype}")
+            raise ValueError(f"out must be (>= {n}, {', '.join(map(str, self.shape))}) float32, "
+                             f"got {out.shape} {out.dtype}")
         for k in range(n):
             self.preprocess(images[k], boxes[k], orders[k], out=out[k])
         return out[:n]
@@ -190,7 +191,8 @@ class NeutralNormaliser:
         when none was registered. ``out`` may be ``faces`` (in place) or a preallocated array.
         """
         if faces.ndim != 4 or faces.shape[1:] != self.shape or faces.dtype != np.float32:
-            raise ValueError(f"faces must be (N, {', '.join(map(str, self.shape))}) float32, got {faces.shape} {faces.dtype}")
+            raise ValueError(f"faces must be (N, {', '.join(map(str, self.shape))}) float32, "
+                             f"got {faces.shape} {faces.dtype}")
         if self.mode == "none":
             if out is not None and out is not faces:
                 out[...] = faces

@@ -176,5 +176,5 @@ class VisionWorker:
     def _safe(fn: Callable, *args: object) -> None:
         try:
             fn(*args)
-        except Exception:  # noqa: BLE001 - one bad frame must not stop the worker
+        except Exception:
             log.exception("vision worker: %s failed", getattr(fn, "__name__", fn))

@@ -7,9 +7,9 @@ import logging
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from ..runtime.errors import UGotMeError
-from ..runtime.jpeg import DEFAULT_MAX_PIXELS, MAX_SIDE
-from ..runtime.ring_buffer import DEFAULT_MAX_FRAME_BYTES
+from ugotme.runtime.errors import UGotMeError
+from ugotme.runtime.jpeg import DEFAULT_MAX_PIXELS, MAX_SIDE
+from ugotme.runtime.ring_buffer import DEFAULT_MAX_FRAME_BYTES
 from ugotme.wire import protocol as P
 from .compat import CLOCKS
 from .server import (COMPAT_CHOICES, COMPAT_FRAME_PORT, COMPAT_TURN_PORT, DEFAULT_FRAME_PORT,
@@ -89,7 +89,7 @@ def _serve(args: argparse.Namespace) -> int:
     except ValueError as exc:
         log.error("%s", exc)
         return 2
-    from ..runtime.engine import Engine, EngineOptions  # noqa: PLC0415 (onnxruntime only when serving)
+    from ugotme.runtime.engine import Engine, EngineOptions
 
     try:
         engine = Engine.from_bundle(opts.bundle, EngineOptions(precision=opts.precision,

@@ -17,9 +17,9 @@ from typing import Any, Optional, Sequence
 
 from ugotme.frame_formats import FORMAT_JPEG
 
-from ..runtime.errors import FrameDecodeError, TurnError
-from ..wire import protocol as P
-from ..wire.compat import (CODE_SUCCESS, FAIL_REPLY, RESET_UTTERANCE, SILENT_REPLY, CompatRequest,
+from ugotme.runtime.errors import FrameDecodeError, TurnError
+from ugotme.wire import protocol as P
+from ugotme.wire.compat import (CODE_SUCCESS, FAIL_REPLY, RESET_UTTERANCE, SILENT_REPLY, CompatRequest,
                            parse_request)
 from .engine_api import EngineLike
 from .stats import ServerStats
@@ -115,7 +115,7 @@ class CompatHandler:
             self._stats.error(P.ERR_BAD_TURN)
             self._stats.turn_done(None, ok=False)
             return FAIL_REPLY
-        except Exception:  # noqa: BLE001 - a bug: keep serving; the robot gets the failure code
+        except Exception:
             log.exception("engine failed on a compat turn")
             self._stats.error(P.ERR_INTERNAL)
             self._stats.turn_done(None, ok=False)
@@ -136,6 +136,6 @@ class CompatHandler:
             log.warning("compat: the robot's sentence was refused (%s); answering the human turn "
                         "without it", exc)
             self._stats.error(P.ERR_BAD_TURN)
-        except Exception:  # noqa: BLE001 - a bug: counted and logged, the human turn still answered
+        except Exception:
             log.exception("engine failed on the robot's sentence")
             self._stats.error(P.ERR_INTERNAL)

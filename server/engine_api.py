@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Optional, Protocol, Union
 
-from ..runtime.results import TurnResult
+from ugotme.runtime.results import TurnResult
 
 Buffer = Union[bytes, bytearray, memoryview]
 
@@ -49,6 +49,6 @@ class EngineLike(Protocol):
 def load_engine(bundle: Path, options: Any = None) -> EngineLike:
     """Build the runtime Engine from a bundle folder (imported here so the server module itself
     does not load onnxruntime until a real engine is wanted)."""
-    from ..runtime.engine import Engine  # noqa: PLC0415 (lazy: tests run with a fake engine)
+    from ugotme.runtime.engine import Engine
 
     return Engine.from_bundle(bundle, options)

@@ -12,8 +12,8 @@ import logging
 import time
 from typing import Any, Callable, Optional, Sequence
 
-from ..runtime.errors import FrameDecodeError, TurnError
-from ..runtime.results import TurnResult
+from ugotme.runtime.errors import FrameDecodeError, TurnError
+from ugotme.runtime.results import TurnResult
 from ugotme.text_check import scrub
 from ugotme.wire import protocol as P
 from .engine_api import EngineLike
@@ -64,13 +64,13 @@ class NativeHandler:
             self._stats.error(exc.code)
             log.info("malformed request (%s): %s", exc.code, exc.detail)
             return envelope + P.Error(exc.code, scrub(exc.detail), exc.request_id).to_frames()
-        except Exception as exc:  # noqa: BLE001 - a bug in the decoder: answer, keep serving
+        except Exception as exc:
             log.exception("decoding a request failed")
             self._stats.error(P.ERR_INTERNAL)
             return envelope + internal_error(exc, None)
         try:
             return self._dispatch(msg, envelope, received)
-        except Exception as exc:  # noqa: BLE001 - e.g. engine.stats() failing: answer, keep serving
+        except Exception as exc:
             log.exception("request %s failed", msg.TYPE)
             self._stats.error(P.ERR_INTERNAL)
             return envelope + internal_error(exc, getattr(msg, "id", None))
@@ -121,7 +121,7 @@ class NativeHandler:
             self._stats.error(P.ERR_BAD_TURN)
             self._stats.turn_done(None, ok=False)
             return P.Error(P.ERR_BAD_TURN, scrub(str(exc)), msg.id).to_frames()
-        except Exception as exc:  # noqa: BLE001 - a bug: keep serving; the peer is told
+        except Exception as exc:
             log.exception("engine failed on turn %d", msg.id)
             self._stats.error(P.ERR_INTERNAL)
             self._stats.turn_done(None, ok=False)

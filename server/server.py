@@ -21,9 +21,9 @@ from typing import Any, Callable, Optional
 
 import zmq
 
-from .. import __version__
-from ..runtime.jpeg import FRAME_FORMATS
-from ..runtime.manifest import LABELS
+from ugotme import __version__
+from ugotme.runtime.jpeg import FRAME_FORMATS
+from ugotme.runtime.manifest import LABELS
 from ugotme.wire import protocol as P
 from ugotme.wire.endpoints import bind_tcp, tcp_endpoint
 from .compat import CLOCKS, CompatHandler
@@ -248,7 +248,7 @@ class Server:
                         break
                     try:
                         on_frame(parts)
-                    except Exception:  # noqa: BLE001 - one bad frame must not stop the receiver
+                    except Exception:
                         log.exception("frame handling failed")
                         self.stats.error(P.ERR_INTERNAL, frame=True)
         finally:
@@ -277,7 +277,7 @@ class Server:
                             break
                         try:
                             reply = on_request(parts)
-                        except Exception:  # noqa: BLE001 - a bug: still one reply, keep serving
+                        except Exception:
                             log.exception("request handling failed")
                             self.stats.error(P.ERR_INTERNAL)
                             reply = _failure(failure_reply, parts)
@@ -312,7 +312,7 @@ def _failure(failure_reply: Callable[[list[bytes]], list[bytes]],
     """The handler's failure reply to ``parts``; None (logged) if even that cannot be built."""
     try:
         return failure_reply(parts)
-    except Exception:  # noqa: BLE001 - the router thread must survive its handler
+    except Exception:
         log.exception("no failure reply could be built; the request goes unanswered")
         return None
 

@@ -74,7 +74,7 @@ class TurnWorker:
                 self._stats.queued(-1)
                 try:
                     body = job.run(job.received)  # jobs turn expected errors into error replies
-                except Exception:  # noqa: BLE001 - a bug in one job must not stop the worker
+                except Exception:
                     log.exception("turn job failed unexpectedly; answering with the fallback reply")
                     self._stats.error(ErrorCode.INTERNAL)
                     body = job.fallback

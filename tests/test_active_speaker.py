@@ -16,7 +16,7 @@ from ugotme.runtime.manifest import DetectorConfig, FacePreprocess
 from ugotme.runtime.results import FaceBox
 
 sys.path.insert(0, str(Path(__file__).parent))
-from vision_scenes import (SCENE_W, canvas, head_rgb, mtcnn_dir, mtcnn_sessions, paste,  # noqa: E402,F401
+from vision_scenes import (SCENE_W, canvas, head_rgb, mtcnn_dir, mtcnn_sessions, paste,  # noqa: F401
                            scaled_head, speaker_scene)
 
 W = 1280

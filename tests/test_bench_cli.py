@@ -13,11 +13,11 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 pytest.importorskip("onnx")  # the stub bundle is written with onnx
 
-from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
-from ugotme.bench.report import Row, format_table, latency_row, set_ratio  # noqa: E402
-from ugotme.bench.stats import TimingPlan, summarise, time_calls  # noqa: E402
-from ugotme.bench.targets import evaluate  # noqa: E402
-from vision_scenes import MTCNN_ROLES, mtcnn_dir  # noqa: E402,F401 (fixture)
+from stubs.make_stub_bundle import make_stub_bundle
+from ugotme.bench.report import Row, format_table, latency_row, set_ratio
+from ugotme.bench.stats import TimingPlan, summarise, time_calls
+from ugotme.bench.targets import evaluate
+from vision_scenes import MTCNN_ROLES, mtcnn_dir  # noqa: F401 (fixture)
 
 STAGE_ROWS = ("jpeg_decode 640x480", "jpeg_decode 1280x720", "mtcnn 640x480 ours fp32",
               "mtcnn 1280x720 ours fp32", "mtcnn 1280x720 ours engine setting",
@@ -58,7 +58,7 @@ def test_targets_are_evaluated_not_asserted():
 
 
 @pytest.fixture(scope="module")
-def face_stub(tmp_path_factory, mtcnn_dir):  # noqa: F811
+def face_stub(tmp_path_factory, mtcnn_dir):
     files = {role: mtcnn_dir / f"{role}.onnx" for role in MTCNN_ROLES}
     return make_stub_bundle(tmp_path_factory.mktemp("bench-stub"), mtcnn_files=files)
 

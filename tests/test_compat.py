@@ -138,7 +138,7 @@ def test_malformed_requests_fail_and_serving_goes_on(server: Server, robot: Comp
 
 
 class RefusesRobotTurns(FakeEngine):
-    def on_turn(self, text, start, end, **kw):  # noqa: ANN001, ANN201
+    def on_turn(self, text, start, end, **kw):
         if kw.get("from_robot"):
             from ugotme.runtime.errors import TurnError
 

@@ -12,13 +12,13 @@ import pytest
 
 pytest.importorskip("onnx")  # the stub bundle is written with the onnx package
 
-from ugotme.cli import main  # noqa: E402
-from ugotme.runtime.bundle import BundleOptions, open_graphs  # noqa: E402
-from ugotme.runtime.errors import ManifestError  # noqa: E402
+from ugotme.cli import main
+from ugotme.runtime.bundle import BundleOptions, open_graphs
+from ugotme.runtime.errors import ManifestError
 
 sys.path.insert(0, str(Path(__file__).parent))
-from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
-from vision_scenes import MTCNN_ROLES, astronaut_rgb, mtcnn_dir, speaker_scene  # noqa: E402,F401
+from stubs.make_stub_bundle import make_stub_bundle
+from vision_scenes import MTCNN_ROLES, astronaut_rgb, mtcnn_dir, speaker_scene  # noqa: F401
 
 
 @pytest.fixture(scope="module")

@@ -13,13 +13,13 @@ import pytest
 
 pytest.importorskip("onnx")  # the stub bundle is written with onnx (not torch)
 
-from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
-from ugotme.runtime.engine import Engine, EngineOptions, NeutralFaceError  # noqa: E402
-from ugotme.runtime.notes import Note, NoteCode  # noqa: E402
-from ugotme.runtime.errors import FrameDecodeError, TurnError  # noqa: E402
-from ugotme.runtime.manifest import LABELS  # noqa: E402
-from ugotme.runtime.policy import DEFAULT_EXPRESSIONS  # noqa: E402
-from vision_scenes import MTCNN_ROLES, canvas, mtcnn_dir, speaker_scene  # noqa: E402,F401 (fixture)
+from stubs.make_stub_bundle import make_stub_bundle
+from ugotme.runtime.engine import Engine, EngineOptions, NeutralFaceError
+from ugotme.runtime.notes import Note, NoteCode
+from ugotme.runtime.errors import FrameDecodeError, TurnError
+from ugotme.runtime.manifest import LABELS
+from ugotme.runtime.policy import DEFAULT_EXPRESSIONS
+from vision_scenes import MTCNN_ROLES, canvas, mtcnn_dir, speaker_scene  # noqa: F401 (fixture)
 
 FPS = 25.0
 
@@ -30,7 +30,7 @@ def stub_bundle(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def face_bundle(tmp_path_factory, mtcnn_dir):  # noqa: F811
+def face_bundle(tmp_path_factory, mtcnn_dir):
     files = {role: mtcnn_dir / f"{role}.onnx" for role in MTCNN_ROLES}
     return make_stub_bundle(tmp_path_factory.mktemp("faces"), mtcnn_files=files, max_frames=100)
 

@@ -8,12 +8,12 @@ import pytest
 
 pytest.importorskip("onnx")  # the stub bundle is written with onnx (not torch)
 
-from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
-from test_engine import FPS, blank_jpeg, face_jpegs, jpeg, opts  # noqa: E402,F401 (fixtures)
-from ugotme.runtime.engine import Engine, EngineClosedError, EngineOptions  # noqa: E402
-from ugotme.runtime.notes import NoteCode  # noqa: E402
-from ugotme.runtime.errors import TurnError, UGotMeError  # noqa: E402
-from vision_scenes import MTCNN_ROLES, mtcnn_dir, speaker_scene  # noqa: E402,F401 (fixture)
+from stubs.make_stub_bundle import make_stub_bundle
+from test_engine import FPS, blank_jpeg, face_jpegs, jpeg, opts  # noqa: F401 (fixtures)
+from ugotme.runtime.engine import Engine, EngineClosedError, EngineOptions
+from ugotme.runtime.notes import NoteCode
+from ugotme.runtime.errors import TurnError, UGotMeError
+from vision_scenes import MTCNN_ROLES, mtcnn_dir, speaker_scene  # noqa: F401 (fixture)
 
 T0 = 0.04  # frames start just after the robot's sentence
 LISTEN = 3  # face frames before the person starts speaking
@@ -23,7 +23,7 @@ END = T0 + (LISTEN + SPEAK - 1) / FPS
 
 
 @pytest.fixture(scope="module")
-def face_bundle(tmp_path_factory, mtcnn_dir):  # noqa: F811
+def face_bundle(tmp_path_factory, mtcnn_dir):
     files = {role: mtcnn_dir / f"{role}.onnx" for role in MTCNN_ROLES}
     return make_stub_bundle(tmp_path_factory.mktemp("hint"), mtcnn_files=files, max_frames=100)
 

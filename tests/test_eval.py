@@ -11,11 +11,11 @@ import pytest
 
 pytest.importorskip("onnx")
 
-from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
-from ugotme.export import meld  # noqa: E402
-from ugotme.export.evaluate import EvalOptions, evaluate_bundle  # noqa: E402
-from ugotme.export.metrics import f1_report  # noqa: E402
-from ugotme.runtime.manifest import LABELS  # noqa: E402
+from stubs.make_stub_bundle import make_stub_bundle
+from ugotme.export import meld
+from ugotme.export.evaluate import EvalOptions, evaluate_bundle
+from ugotme.export.metrics import f1_report
+from ugotme.runtime.manifest import LABELS
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"
 pytestmark = pytest.mark.skipif(not (MELD_DIR / "dev_sent_emo.csv").is_file(), reason="MELD csv absent")

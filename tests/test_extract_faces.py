@@ -34,7 +34,7 @@ def _write_clip(path: Path, frames: list[np.ndarray]) -> None:
 
 
 @pytest.fixture(scope="module")
-def clips(tmp_path_factory, mtcnn_dir):  # noqa: F811
+def clips(tmp_path_factory, mtcnn_dir):
     root = tmp_path_factory.mktemp("extract")
     bundle = make_stub_bundle(root / "bundle", mtcnn_files={r: mtcnn_dir / f"{r}.onnx" for r in MTCNN_ROLES})
     videos = root / "videos"

@@ -172,5 +172,6 @@ def test_uint8_wrap_delta_by_hand():
     got = norm.apply(faces)
     want = ((b.astype(np.int64) - a) % 256 - 127.5) / 127.5  # numpy uint8 b - a wraps the same way
     np.testing.assert_allclose(got[1], want.transpose(2, 0, 1), atol=1e-6)
-    np.testing.assert_array_equal(got[1], ((b - a).astype(np.float32).transpose(2, 0, 1) - 127.5) * np.float32(1 / 127.5))
+    wrapped = (b - a).astype(np.float32).transpose(2, 0, 1)  # uint8 b - a wraps modulo 256
+    np.testing.assert_array_equal(got[1], (wrapped - 127.5) * np.float32(1 / 127.5))
     assert np.all(got[0] == -1.0)

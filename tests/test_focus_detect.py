@@ -11,19 +11,19 @@ import pytest
 
 pytest.importorskip("onnx")  # the stub bundle is written with onnx (not torch)
 
-from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
-from test_engine import FPS, jpeg, opts  # noqa: E402
-from ugotme.runtime import boxes as bx  # noqa: E402
-from ugotme.runtime.engine import Engine, EngineOptions  # noqa: E402
-from ugotme.runtime.notes import NoteCode  # noqa: E402
-from ugotme.runtime.manifest import DetectorConfig, FacePreprocess  # noqa: E402
-from ugotme.runtime.mtcnn import FaceDetector  # noqa: E402
-from ugotme.runtime.speculation import focus_region  # noqa: E402
-from vision_scenes import MTCNN_ROLES, mtcnn_dir, mtcnn_sessions, speaker_scene  # noqa: E402,F401 (fixture)
+from stubs.make_stub_bundle import make_stub_bundle
+from test_engine import FPS, jpeg, opts
+from ugotme.runtime import boxes as bx
+from ugotme.runtime.engine import Engine, EngineOptions
+from ugotme.runtime.notes import NoteCode
+from ugotme.runtime.manifest import DetectorConfig, FacePreprocess
+from ugotme.runtime.mtcnn import FaceDetector
+from ugotme.runtime.speculation import focus_region
+from vision_scenes import MTCNN_ROLES, mtcnn_dir, mtcnn_sessions, speaker_scene  # noqa: F401 (fixture)
 
 
 @pytest.fixture(scope="module")
-def detector(mtcnn_dir):  # noqa: F811
+def detector(mtcnn_dir):
     return FaceDetector(*mtcnn_sessions(mtcnn_dir), DetectorConfig())
 
 
@@ -34,7 +34,7 @@ def scene_bgr() -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def face_bundle(tmp_path_factory, mtcnn_dir):  # noqa: F811
+def face_bundle(tmp_path_factory, mtcnn_dir):
     files = {role: mtcnn_dir / f"{role}.onnx" for role in MTCNN_ROLES}
     return make_stub_bundle(tmp_path_factory.mktemp("focus"), mtcnn_files=files, max_frames=100)
 

@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("onnx")  # only to write the stub bundle, in this (parent) process
 
-from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
+from stubs.make_stub_bundle import make_stub_bundle
 
 FORBIDDEN = ("torch", "onnx", "transformers")
 PACKAGES = ("ugotme.runtime", "ugotme.server", "ugotme.robot_client", "ugotme.wire")

@@ -10,9 +10,9 @@ import pytest
 
 pytest.importorskip("onnx")  # the stub bundle is written with onnx
 
-from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
-from ugotme.cli import main  # noqa: E402
-from vision_scenes import speaker_scene  # noqa: E402
+from stubs.make_stub_bundle import make_stub_bundle
+from ugotme.cli import main
+from vision_scenes import speaker_scene
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,7 @@ from ugotme.runtime.manifest import DetectorConfig
 from ugotme.runtime.mtcnn import DetectorOptions, FaceDetector, pyramid_scales
 
 sys.path.insert(0, str(Path(__file__).parent))
-from vision_scenes import (MTCNN_ROLES, astronaut_rgb, canvas, mtcnn_dir, mtcnn_sessions,  # noqa: E402,F401
+from vision_scenes import (MTCNN_ROLES, astronaut_rgb, canvas, mtcnn_dir, mtcnn_sessions,  # noqa: F401
                            speaker_scene)
 
 # --- box arithmetic (no torch) ----------------------------------------------------------------

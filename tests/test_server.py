@@ -513,10 +513,10 @@ def test_a_part_over_the_zmq_limit_drops_only_that_connection(server: Server) ->
 class BrokenEngine(FakeEngine):
     """Fails in ways the engine should not: the server must answer and keep serving."""
 
-    def stats(self):  # noqa: ANN201
+    def stats(self):
         raise RuntimeError("stats exploded")
 
-    def on_turn(self, text, start, end, **kw):  # noqa: ANN001, ANN201
+    def on_turn(self, text, start, end, **kw):
         if "explode" in text:
             raise RuntimeError("inference exploded")
         return super().on_turn(text, start, end, **kw)

@@ -13,8 +13,8 @@ from ugotme.runtime.text import Tokenizer
 pytest.importorskip("transformers")
 pytest.importorskip("torch")  # ugotme.export.default_weights needs it
 
-from ugotme.export.default_weights import minilm_dir  # noqa: E402
-from ugotme.export.tokenizer_export import (ROBERTA_MASK, ROBERTA_SPECIALS,  # noqa: E402
+from ugotme.export.default_weights import minilm_dir
+from ugotme.export.tokenizer_export import (ROBERTA_MASK, ROBERTA_SPECIALS,
                                             TokenizerExportError, export_tokenizer, meld_texts,
                                             tokens_per_word, train_meld_bpe)
 

@@ -324,7 +324,8 @@ def test_committed_default_weights_if_present():
     import json
 
     record = json.loads(RECORD_FILE.read_text())
-    assert record["command"].startswith("ugotme train") and record["seed"] == data["extra"]["training"]["options"]["seed"]
+    assert record["command"].startswith("ugotme train")
+    assert record["seed"] == data["extra"]["training"]["options"]["seed"]
 
 
 @pytest.mark.slow

@@ -41,7 +41,7 @@ class CompatRequest:
 def parse_request(body: Sequence[bytes], arrival: float) -> CompatRequest:
     """``[task, utterance, ts_end, duration, from_ameca]`` -> CompatRequest; MessageError otherwise.
     Checked in this order: part count, UTF-8, utterance length, utterance characters (as the
-    native protocol's strings: runtime.text_input), the numbers."""
+    native protocol's strings: ugotme.text_check), the numbers."""
     if len(body) != REQUEST_PARTS:
         raise P.MessageError(P.ERR_BAD_PARTS, f"expected {REQUEST_PARTS} parts after the identity, "
                              f"got {len(body)}")

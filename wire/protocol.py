@@ -23,7 +23,6 @@ import dataclasses
 import enum
 import functools
 import json
-import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -478,8 +477,9 @@ def split_envelope(parts: Sequence[Any]) -> tuple[list[Any], list[Any]]:
 
 
 __all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE_BYTES", "MAX_HEADER_BYTES", "MAX_TEXT_CHARS", "INT_MIN",
-           "INT_MAX", "ZMQ_MAXMSGSIZE", "ZMQ_MAXMSGSIZE_FACTOR", "ERROR_CODES", "ErrorCode", "ERR_BAD_PARTS", "ERR_OVERSIZED",
-           "ERR_BAD_ENCODING", "ERR_BAD_JSON", "ERR_BAD_VERSION", "ERR_UNKNOWN_TYPE", "ERR_BAD_FIELD",
-           "ERR_BAD_FRAME", "ERR_BAD_TURN", "ERR_INTERNAL", "MessageError", "Message", "Frame",
-           "Describe", "Info", "Turn", "TurnReply", "UtteranceStart", "UtteranceStarted", "Reset", "ResetDone", "StatsRequest", "Stats",
-           "Error", "MESSAGE_TYPES", "REQUEST_TYPES", "decode", "parse_header", "split_envelope"]
+           "INT_MAX", "ZMQ_MAXMSGSIZE", "ZMQ_MAXMSGSIZE_FACTOR", "ERROR_CODES", "ErrorCode", "ERR_BAD_PARTS",
+           "ERR_OVERSIZED", "ERR_BAD_ENCODING", "ERR_BAD_JSON", "ERR_BAD_VERSION", "ERR_UNKNOWN_TYPE",
+           "ERR_BAD_FIELD", "ERR_BAD_FRAME", "ERR_BAD_TURN", "ERR_INTERNAL", "MessageError", "Message", "Frame",
+           "Describe", "Info", "Turn", "TurnReply", "UtteranceStart", "UtteranceStarted", "Reset", "ResetDone",
+           "StatsRequest", "Stats", "Error", "MESSAGE_TYPES", "REQUEST_TYPES", "decode", "parse_header",
+           "split_envelope"]
