@@ -155,5 +155,6 @@ def reply_from_result(turn_id: int, result: TurnResult, queue_ms: float,
         frames_in_window=int(result.frames_in_window), frames_skipped=int(result.frames_skipped),
         from_robot=bool(result.from_robot), bundle_version=result.bundle_version,
         untrained_components=list(result.untrained_components), timings=timings,
-        notes=[str(n) for n in result.notes], emotion=result.emotion, expression=result.expression,
+        notes=[str(n) for n in result.notes], note_codes=[n.code.value for n in result.notes],
+        emotion=result.emotion, expression=result.expression,
         frames_failed=int(getattr(result, "frames_failed", 0)))

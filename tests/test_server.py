@@ -538,3 +538,18 @@ def test_engine_failures_become_internal_errors() -> None:
             lk.close()
     with pytest.raises(RuntimeError, match="already started"):
         srv.start()
+
+
+def test_reply_carries_each_note_as_text_and_code() -> None:
+    from ugotme.runtime.notes import Note, NoteCode
+    from ugotme.runtime.results import TurnResult
+    from ugotme.server.native import reply_from_result
+
+    notes = [Note(NoteCode.NO_NEUTRAL_FOR_PERSON, {"person_id": "ann"}), Note(NoteCode.NO_SPEAKER_FACE)]
+    result = TurnResult(turn_id=3, emotion="joy", probabilities={"joy": 1.0}, expression="x", used_faces=False,
+                        face_frames=0, frames_in_window=4, frames_skipped=0, from_robot=False,
+                        bundle_version="b", untrained_components=[], notes=notes)
+    reply = reply_from_result(7, result, 0.5, 2.0)
+    back = P.decode(reply.to_frames())
+    assert back.note_codes == ["no_neutral_for_person", "no_speaker_face"]
+    assert back.notes == [str(n) for n in notes] and "'ann'" in back.notes[0]

@@ -23,6 +23,7 @@ from ugotme.robot_client.script import ScriptTurn
 from ugotme.robot_client.sources import SceneSource
 from ugotme.robot_client.streamer import StreamOptions
 from ugotme.runtime.errors import UGotMeError
+from ugotme.runtime.notes import NoteCode
 from ugotme.runtime.manifest import DEFAULT_WEIGHTS_KEY, DEFAULT_WEIGHTS_RELPATH, MANIFEST_NAME, Manifest, sha256_file
 from ugotme.wire import protocol as P
 from ugotme.server.engine_api import EngineLike, load_engine
@@ -179,7 +180,8 @@ def _print_turn(o: TurnOutcome, out: TextIO) -> None:
         if r.used_faces:
             faces = f"{r.face_frames} face frames of {r.frames_in_window}"
         else:  # say why: no face found, or faces found but not fused (untrained face encoder)
-            unused = next((n for n in r.notes if "not used" in n), "")
+            codes, code = r.note_codes or [], NoteCode.FACES_NOT_USED.value
+            unused = r.notes[codes.index(code)] if code in codes else ""
             faces = f"text only ({unused.split(':')[0]})" if unused else "no face: text only"
         anim = (r.expression or "-").rsplit("/", 1)[-1]
         tm = r.timings

@@ -239,6 +239,7 @@ class TurnReply(Message):
     emotion: Optional[str] = None
     expression: Optional[str] = None
     frames_failed: Optional[int] = None  # window frames unusable (corrupt, overwritten); additive
+    note_codes: Optional[list[str]] = None  # the notes' codes, in the same order; additive
 
 
 @dataclass
