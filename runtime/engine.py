@@ -47,7 +47,7 @@ from .active_speaker import TrackOptions
 from .bundle import Bundle, open_bundle
 from .engine_options import EngineOptions, faces_fused
 from .engine_stats import EngineStats, TurnTally
-from .errors import TextInputError, TurnError, UGotMeError
+from .errors import TurnError, UGotMeError
 from .face_encoder import FaceEncoder
 from .face_preprocess import FacePreprocessor, NeutralNormaliser
 from .frame_store import FrameStore, NeutralFaceError
@@ -59,8 +59,7 @@ from .policy import ExpressionPolicy
 from .results import StageTimings, TurnResult
 from .ring_buffer import FrameRing
 from .speculation import Speculation
-from .text import Turn, render
-from ugotme.text_check import check_text
+from .text import Turn
 from .turn_faces import TurnFaceRequest, face_notes, turn_faces
 from .turn_path import TurnPath
 from .turn_window import finite_seconds, turn_window
@@ -199,7 +198,7 @@ class Engine:
         t0 = time.perf_counter()
         self._check_open()
         try:
-            turn = self._admit(text, speaker, from_robot)
+            turn = self._turns.admit(text, speaker, from_robot)
             start, end = turn_window(start, end, duration)
         except TurnError:
             self._tally.add(turn_errors=1)
@@ -214,21 +213,6 @@ class Engine:
             except TurnError:  # e.g. the training prompt needs a speaker name the turn lacks
                 self._tally.add(turn_errors=1)
                 raise
-
-    def _admit(self, text: str, speaker: Optional[str], from_robot: bool) -> Turn:
-        """The turn as it may enter the dialogue context, or TurnError: well-formed text and
-        speaker (text_input), and it renders with the prompt template (the training prompt needs
-        a speaker name), so a stored turn never fails a later one."""
-        try:
-            if isinstance(text, str):
-                check_text(text, "turn text")
-            if isinstance(speaker, str):
-                check_text(speaker, "turn speaker")
-        except TextInputError as exc:
-            raise TurnError(str(exc)) from exc
-        turn = Turn(text, speaker, bool(from_robot))  # TurnError: not a string, empty
-        render(self._turns.template.turn, text=turn.text, speaker=turn.speaker)  # TurnError: speaker needed
-        return turn
 
     def _robot_turn(self, turn: Turn, turn_id: int, end: float, t0: float) -> TurnResult:
         self._turns.context.add(turn)

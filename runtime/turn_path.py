@@ -14,13 +14,17 @@ from typing import Optional
 
 import numpy as np
 
+from ugotme.errors import TextInputError
+from ugotme.text_check import check_text
+
 from .bundle import Bundle
+from .errors import TurnError
 from .fusion import Fusion, pad_faces, softmax
 from .manifest import LABELS, ROLE_FUSION, ROLE_TEXT, Manifest
 from .notes import Note
 from .policy import ExpressionPolicy
 from .results import StageTimings, TurnResult
-from .text import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch
+from .text import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch, render
 from .text_encoder import TextEncoder
 
 log = logging.getLogger(__name__)
@@ -67,6 +71,21 @@ class TurnPath:
         self.policy = policy
         self.max_frames = max_frames
         self.text_tokens = min(m.text.max_tokens, m.fusion.text_tokens)
+
+    def admit(self, text: object, speaker: object, from_robot: bool) -> Turn:
+        """The turn as it may enter the dialogue context, or TurnError: well-formed text and speaker
+        (ugotme.text_check), and it renders with the prompt template (the training prompt needs a
+        speaker name), so a stored turn never fails a later one."""
+        try:
+            if isinstance(text, str):
+                check_text(text, "turn text")
+            if isinstance(speaker, str):
+                check_text(speaker, "turn speaker")
+        except TextInputError as exc:
+            raise TurnError(str(exc)) from exc
+        turn = Turn(text, speaker, bool(from_robot))  # type: ignore[arg-type]  # TurnError: not a string, empty
+        render(self.template.turn, text=turn.text, speaker=turn.speaker)  # TurnError: speaker needed
+        return turn
 
     def warm_up(self, face_embeddings: np.ndarray) -> None:
         """Run the text encoder and fusion once at their largest shapes (arenas sized now)."""
