@@ -22,23 +22,19 @@ from typing import Any, Callable, Optional
 import zmq
 
 from ugotme import __version__
-from ugotme.runtime.jpeg import FRAME_FORMATS
+from ugotme.frame_formats import FRAME_FORMATS
 from ugotme.runtime.manifest import LABELS
 from ugotme.wire import protocol as P
-from ugotme.wire.endpoints import bind_tcp, tcp_endpoint
-from .compat import CLOCKS, CompatHandler
+from ugotme.wire.security import SecurityError, ServerCurve, start_authenticator
+
+from .compat import CLOCKS
 from .engine_api import EngineLike
-from .handler import Handler
-from .native import NativeHandler
-from ugotme.wire.security import SecurityError, ServerCurve, check_bind, is_loopback, secure_server_socket, \
-    start_authenticator
+from .modes import MODES, Mode
 from .stats import ServerStats
 from .worker import TurnWorker
 
 log = logging.getLogger(__name__)
 
-MODE_NATIVE = "native"
-MODE_COMPAT = "compat-humanoidvle"
 COMPAT_CHOICES: tuple[str, ...] = ("humanoidvle",)
 DEFAULT_FRAME_PORT = 5560
 DEFAULT_TURN_PORT = 5561
@@ -86,6 +82,7 @@ class Server:
             raise ValueError(f"compat {self.options.compat!r} not in {COMPAT_CHOICES}")
         if self.options.compat_clock not in CLOCKS:
             raise ValueError(f"compat_clock {self.options.compat_clock!r} not in {CLOCKS}")
+        self._mode: Mode = MODES[self.options.compat]
         self.stats = ServerStats()
         self.frame_port: Optional[int] = None
         self.turn_port: Optional[int] = None
@@ -101,7 +98,7 @@ class Server:
 
     @property
     def mode(self) -> str:
-        return MODE_COMPAT if self.options.compat else MODE_NATIVE
+        return self._mode.name
 
     # --- lifecycle --------------------------------------------------------------------------
     def start(self) -> "Server":
@@ -109,21 +106,13 @@ class Server:
             raise RuntimeError("server already started (a Server starts once; make a new one)")
         self._used = True
         opts = self.options
-        if self.mode == MODE_NATIVE:
-            self._curve = ServerCurve.from_dir(opts.curve_dir) if opts.curve_dir else None
-            check_bind(opts.host, self._curve, opts.insecure)
-        else:
-            if opts.curve_dir:
-                raise SecurityError("CURVE is not available in compat mode: the reference robot "
-                                    "scripts speak plaintext ZeroMQ")
-            if not is_loopback(opts.robot_host):
-                log.warning("compat mode: the link to %s is plaintext, as the reference robot "
-                            "scripts are; keep it on a private network", opts.robot_host)
+        self._curve = self._mode.curve(opts)
         ctx = self._context = zmq.Context()
         try:
             if self._curve is not None:
                 self._auth = start_authenticator(ctx, self._curve)
-            frames, router = self._open_sockets(ctx)
+            sockets = self._mode.open(ctx, opts, self._curve)
+            self.frame_port, self.turn_port = sockets.frame_port, sockets.turn_port
             reply_endpoint = f"inproc://ugotme-replies-{next(_ids)}"
             replies = ctx.socket(zmq.PULL)
             replies.linger = 0
@@ -132,55 +121,21 @@ class Server:
             self._teardown()
             raise
         self._worker = TurnWorker(ctx, reply_endpoint, self.stats, poll_s=opts.poll_ms / 1000.0)
-        handler: Handler
-        if self.mode == MODE_NATIVE:
-            handler = NativeHandler(self.engine, self.stats, self._worker, self.info, opts.max_message_bytes)
-        else:
-            handler = CompatHandler(self.engine, self.stats, self._worker, opts.compat_clock,
-                                    opts.max_message_bytes)
+        handler = self._mode.handler(self.engine, self.stats, self._worker, self.info, opts)
         self._threads = [
-            threading.Thread(target=self._frame_loop, args=(frames, handler.on_frame),
+            threading.Thread(target=self._frame_loop, args=(sockets.frames, handler.on_frame),
                              name="ugotme-frames", daemon=True),
             threading.Thread(target=self._router_loop,
-                             args=(router, replies, handler.on_request, handler.failure_reply),
+                             args=(sockets.router, replies, handler.on_request, handler.failure_reply),
                              name="ugotme-router", daemon=True)]
         self._worker.start()
         for t in self._threads:
             t.start()
         self._started = True
-        self._log_start()
+        self._log_start(sockets.where)
         return self
 
-    def _open_sockets(self, ctx: zmq.Context) -> tuple[zmq.Socket, zmq.Socket]:
-        opts = self.options
-        frames = ctx.socket(zmq.PULL if self.mode == MODE_NATIVE else zmq.SUB)
-        router = ctx.socket(zmq.ROUTER)
-        for sock in (frames, router):
-            sock.linger = 0
-            # libzmq's hard per-part limit: beyond it the connection is dropped before we see
-            # the message. Below it, our own check answers `oversized`.
-            sock.setsockopt(zmq.MAXMSGSIZE, P.ZMQ_MAXMSGSIZE_FACTOR * opts.max_message_bytes)
-        router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a reply to a vanished peer is an error, not silence
-        if self.mode == MODE_NATIVE:
-            frames.rcvhwm = opts.frame_hwm
-            if self._curve is not None:
-                secure_server_socket(frames, self._curve)
-                secure_server_socket(router, self._curve)
-            self.frame_port = bind_tcp(frames, opts.host, opts.frame_port)
-            self.turn_port = bind_tcp(router, opts.host, opts.turn_port)
-        else:
-            frames.setsockopt(zmq.CONFLATE, 1)  # keep only the newest frame if we ever lag
-            frames.setsockopt(zmq.SUBSCRIBE, b"")
-            frames.connect(tcp_endpoint(opts.robot_host, opts.robot_frame_port))
-            router.connect(tcp_endpoint(opts.robot_host, opts.robot_turn_port))
-            self.frame_port, self.turn_port = opts.robot_frame_port, opts.robot_turn_port
-        return frames, router
-
-    def _log_start(self) -> None:
-        opts = self.options
-        where = (f"frames tcp://{opts.host}:{self.frame_port}, turns tcp://{opts.host}:{self.turn_port}"
-                 if self.mode == MODE_NATIVE else
-                 f"robot {opts.robot_host}: frames :{opts.robot_frame_port}, turns :{opts.robot_turn_port}")
+    def _log_start(self, where: str) -> None:
         log.info("serving bundle %s (%s mode; %s; %s)", self.engine.bundle_version, self.mode, where,
                  "CURVE" if self._curve else "no CURVE")
         untrained = list(self.engine.untrained_components)
