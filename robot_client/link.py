@@ -1,5 +1,5 @@
 """The robot side of the native protocol (docs/PROTOCOL.md): frames out on a PUSH socket, requests
-on a DEALER socket, using the same message classes as the server (ugotme.server.protocol).
+on a DEALER socket, using the same message classes as the server (ugotme.wire.protocol).
 
 Thread use: ``send_frame`` from the streaming thread only; every request method from one other
 thread (each socket belongs to one thread).

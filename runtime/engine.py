@@ -27,7 +27,7 @@ from text alone with a note; never black images. Bad input never breaks the engi
 raises FrameDecodeError from ``push_frame`` (counted: over its byte or pixel limit, a JPEG judged by
 its header before any decode, a seq beyond 64 bits), a corrupt JPEG is counted by the worker, an
 invalid turn raises TurnError (counted) and changes nothing. A turn's text and speaker are checked
-where they enter (``text_input.check_text``: no lone surrogates, no control characters but TAB, LF,
+where they enter (``ugotme.text_check``: no lone surrogates, no control characters but TAB, LF,
 CR) and a robot turn must render with the prompt template before it is stored, so nothing in the
 dialogue context can fail a later turn; a turn that fails for any reason (TurnError or an error
 inside inference) leaves the context as it was.

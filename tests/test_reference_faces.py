@@ -104,7 +104,7 @@ def runtime_inputs(cfg: FacePreprocess, frames, neutral_frame=None) -> np.ndarra
     s = pre.size
     faces = []
     for bgr, box in frames:
-        stored = pre.crop(bgr, box)  # VisionCache keeps this crop (BGR frame, BGR config: no flip)
+        stored = pre.crop(bgr, box)  # the FrameStore keeps this crop (BGR frame, BGR config: no flip)
         faces.append(pre.preprocess(stored, (0, 0, s, s), cfg.channel_order))
     norm = NeutralNormaliser(cfg)
     neutral = None if neutral_frame is None else pre.preprocess(neutral_frame[0], neutral_frame[1], "BGR")
