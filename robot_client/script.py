@@ -11,7 +11,8 @@ Script lines (blank lines and lines starting with ``#`` are skipped)::
 ``duration``: how long it was spoken (its frames are the last ``duration`` seconds before
 ``at``; default 2 s); ``robot``: the robot's own sentence (context only); ``reset``: start a new
 dialogue; ``direction_deg``: the sound direction the robot's microphones reported (turns the head).
-A human turn's start (``at - duration``, :attr:`ScriptTurn.start`) is when the robot client sends
+Lines are decoded strictly (``ugotme.strict_json``: known keys, exact JSON types, ints accepted for
+numbers). A human turn's start (``at - duration``, :attr:`ScriptTurn.start`) is when the robot client sends
 the native ``utterance_start`` hint, as a VAD would (RobotClient ``utterance_hints``).
 """
 
@@ -23,8 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Optional, TextIO
 
+from ugotme.strict_json import decode
+
 DEFAULT_DURATION_S = 2.0
-_KEYS = {"at", "text", "duration", "speaker", "robot", "reset", "direction_deg"}
 
 
 class ScriptError(ValueError):
@@ -62,20 +64,7 @@ def parse_line(line: str, where: str = "line") -> Optional[ScriptTurn]:
         raise ScriptError(f"{where}: not JSON: {exc}") from exc
     if not isinstance(obj, dict):
         raise ScriptError(f"{where}: expected an object")
-    unknown = sorted(set(obj) - _KEYS)
-    if unknown:
-        raise ScriptError(f"{where}: unknown keys {unknown}")
-    try:
-        turn = ScriptTurn(at=float(obj["at"]), text=str(obj.get("text", "")),
-                          duration=float(obj.get("duration", DEFAULT_DURATION_S)),
-                          speaker=obj.get("speaker"), robot=bool(obj.get("robot", False)),
-                          reset=bool(obj.get("reset", False)),
-                          direction_deg=None if obj.get("direction_deg") is None
-                          else float(obj["direction_deg"]))
-    except KeyError as exc:
-        raise ScriptError(f"{where}: missing 'at'") from exc
-    except (TypeError, ValueError) as exc:
-        raise ScriptError(f"{where}: {exc}") from exc
+    turn = decode(ScriptTurn, obj, where, ScriptError)  # strict: known keys, exact types
     if not (math.isfinite(turn.at) and turn.at >= 0 and math.isfinite(turn.duration) and turn.duration >= 0):
         raise ScriptError(f"{where}: 'at' and 'duration' must be finite and >= 0")
     if not turn.reset and not turn.text.strip():

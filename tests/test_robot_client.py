@@ -45,9 +45,11 @@ def test_script_file(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("line, match", [
-    ("{oops", "not JSON"), ("[1]", "object"), ('{"text": "hi"}', "missing 'at'"),
+    ("{oops", "not JSON"), ("[1]", "object"), ('{"text": "hi"}', "missing key 'at'"),
     ('{"at": 1, "text": "hi", "colour": "red"}', "unknown keys"), ('{"at": -1, "text": "hi"}', ">= 0"),
-    ('{"at": 1, "text": "  "}', "needs 'text'"), ('{"at": "soon", "text": "hi"}', "could not convert"),
+    ('{"at": 1, "text": "  "}', "needs 'text'"), ('{"at": "soon", "text": "hi"}', "at: expected a number"),
+    ('{"at": 1, "text": "hi", "robot": 1}', "robot: expected true or false"),  # no silent truthiness
+    ('{"at": 1, "text": 7}', "text: expected a string"),
 ])
 def test_script_errors_name_the_line(line: str, match: str) -> None:
     with pytest.raises(ScriptError, match=match):
