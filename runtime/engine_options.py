@@ -16,6 +16,7 @@ from .jpeg import DEFAULT_MAX_PIXELS
 from .manifest import ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET, ROLE_RNET, ROLE_TEXT, Manifest
 from .ring_buffer import DEFAULT_CAPACITY, DEFAULT_MAX_FRAME_BYTES
 from .sessions import SessionOptions
+from .turn_faces import FrameSelection
 
 __all__ = ["EngineOptions", "faces_fused", "VISION_ROLES", "TURN_ROLES"]
 
@@ -23,7 +24,6 @@ VISION_ROLES = (ROLE_PNET, ROLE_RNET, ROLE_ONET, ROLE_FACE)
 TURN_ROLES = (ROLE_TEXT, ROLE_FUSION)
 
 Precision = Literal["auto", "fp32", "int8"]
-FrameSelection = Literal["first", "uniform"]
 Stride = Literal["auto", "off"]
 NeutralAnchor = Literal["window", "segment"]
 Prompt = Literal["deployment", "training"]

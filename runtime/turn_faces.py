@@ -12,8 +12,9 @@ faces encoded here: beyond it a uniform subset is used (the first face, the neut
 from __future__ import annotations
 
 import enum
+import typing
 from dataclasses import dataclass, field
-from typing import Hashable, Optional
+from typing import Hashable, Literal, Optional
 
 import numpy as np
 
@@ -23,9 +24,11 @@ from .notes import Note, NoteCode
 from .ring_buffer import FrameRef
 from .speculation import Speculation
 
-__all__ = ["TurnFaceRequest", "TurnFaces", "turn_faces", "face_notes", "select_frames", "FRAME_SELECTIONS"]
+__all__ = ["TurnFaceRequest", "TurnFaces", "turn_faces", "face_notes", "select_frames", "FRAME_SELECTIONS",
+           "FrameSelection"]
 
-FRAME_SELECTIONS: tuple[str, ...] = ("first", "uniform")
+FrameSelection = Literal["first", "uniform"]  # EngineOptions.frame_selection
+FRAME_SELECTIONS: tuple[str, ...] = typing.get_args(FrameSelection)
 
 
 def select_frames(n: int, max_frames: int, mode: str) -> list[int]:
