@@ -196,12 +196,10 @@ def _read(path: Path, allow_pickle: bool) -> Any:
     except pickle.UnpicklingError as exc:
         # Only a well-formed (zip) torch file that holds non-tensor objects goes on to the restricted reader.
         if "Weights only load failed" not in str(exc) or not zipfile.is_zipfile(path):
-            raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or not a torch file): "
-                                  f"{_first_line(exc)}") from exc
+            raise _unreadable(path, exc) from exc
         data = _read_restricted(path, allow_pickle)
     except _CORRUPT as exc:
-        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or not a torch file): "
-                              f"{_first_line(exc)}") from exc
+        raise _unreadable(path, exc) from exc
     return data
 
 
@@ -211,8 +209,7 @@ def _read_restricted(path: Path, allow_pickle: bool) -> Any:
     try:
         data = restricted_load(path)
     except (pickle.UnpicklingError, *_CORRUPT) as exc:
-        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or not a torch file): "
-                              f"{_first_line(exc)}") from exc
+        raise _unreadable(path, exc) from exc
     kept = {k: v for k, v in data.items() if k not in IGNORED_PARTS} if isinstance(data, dict) else data
     refused = sorted({f"{p.origin} (at {p.path or 'top level'})" for p in stand_ins(kept)})
     if not refused:
@@ -242,6 +239,10 @@ def _torch_load(path: Path, *, weights_only: bool) -> Any:
         if "mmap" not in str(exc):
             raise
     return torch.load(path, map_location="cpu", weights_only=weights_only)
+
+
+def _unreadable(path: Path, exc: BaseException) -> CheckpointError:
+    return CheckpointError(f"{path}: not a readable checkpoint (corrupt or not a torch file): {_first_line(exc)}")
 
 
 def _first_line(exc: BaseException) -> str:
