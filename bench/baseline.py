@@ -35,6 +35,7 @@ import numpy as np
 from ugotme.runtime.errors import UGotMeError
 from ugotme.runtime.manifest import Manifest
 from ugotme.runtime.text import pad_batch
+
 from .dialogue import DialogueText, tokens_of_length
 from .report import Row, latency_row
 from .stages import OrtStages, StageInputs

@@ -33,6 +33,7 @@ from ugotme.runtime.text import DialogueContext, Tokenizer, Turn, build_input_id
 from ugotme.runtime.text_encoder import TextEncoder
 from ugotme.runtime.frame_store import FrameStore
 from ugotme.runtime.speculation import Speculation
+
 from .dialogue import DialogueText, tokens_of_length
 from .frames import SIZES, jpeg_frames
 from .report import Row, latency_row

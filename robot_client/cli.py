@@ -15,6 +15,7 @@ from typing import Iterable, Optional
 from ugotme.errors import UGotMeError
 from ugotme.wire import protocol as P
 from ugotme.wire.security import ClientCurve
+
 from .compat_robot import CompatRobot, CompatRobotOptions
 from .executor import LoggingExecutor
 from .link import LinkOptions, NativeLink

@@ -12,6 +12,7 @@ import numpy as np
 
 from ugotme.errors import UGotMeError
 from ugotme.wire import protocol as P
+
 from .compat_robot import CompatReply, CompatRobot
 from .executor import ExpressionExecutor, HeadTurner, LoggingExecutor
 from .link import NativeLink

@@ -1,7 +1,8 @@
-"""The server beside the robot: the native protocol (docs/PROTOCOL.md), the HumanoidVLE-compatible
-mode, transport security, and `ugotme serve` / `keys` / `demo`. Torch-free."""
+"""The server beside the robot: the native protocol and the HumanoidVLE-compatible mode (wire
+formats in ``ugotme.wire``), and `ugotme serve` / `keys`. Torch-free."""
 
 from ugotme.wire.protocol import PROTOCOL_VERSION
+
 from .server import Server, ServerOptions, run_until_signal
 
 __all__ = ["PROTOCOL_VERSION", "Server", "ServerOptions", "run_until_signal"]

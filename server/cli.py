@@ -11,6 +11,7 @@ from ugotme.runtime.errors import UGotMeError
 from ugotme.runtime.jpeg import DEFAULT_MAX_PIXELS, MAX_SIDE
 from ugotme.runtime.ring_buffer import DEFAULT_MAX_FRAME_BYTES
 from ugotme.wire import protocol as P
+
 from .compat import CLOCKS
 from .server import (COMPAT_CHOICES, COMPAT_FRAME_PORT, COMPAT_TURN_PORT, DEFAULT_FRAME_PORT,
                      DEFAULT_TURN_PORT, Server, ServerOptions, run_until_signal)

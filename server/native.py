@@ -16,6 +16,7 @@ from ugotme.runtime.errors import FrameDecodeError, TurnError
 from ugotme.runtime.results import TurnResult
 from ugotme.text_check import scrub
 from ugotme.wire import protocol as P
+
 from .engine_api import EngineLike
 from .stats import ServerStats
 from .worker import TurnWorker
