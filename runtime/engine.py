@@ -64,6 +64,7 @@ from .turn_faces import TurnFaceRequest, face_notes, turn_faces
 from .turn_path import TurnPath
 from .turn_window import finite_seconds, turn_window
 from .utterance_hint import HintBoard, HintMatch, UtteranceHint
+from .vision_events import VisionListener
 from .vision_worker import VisionWorker, WorkerOptions
 
 log = logging.getLogger(__name__)
@@ -188,6 +189,11 @@ class Engine:
         if person_id is not None and (not isinstance(person_id, str) or not person_id):
             raise TurnError(f"person_id {person_id!r} must be a non-empty string")
         self._hints.post(UtteranceHint(start, person_id, explicit=True))
+
+    def add_vision_listener(self, listener: VisionListener) -> None:
+        """Call ``listener`` (on the worker thread; it must only store the value) with each processed
+        frame's FrameVision: faces, active speaker, focus region."""
+        self._worker.add_listener(listener)
 
     # --- turns ------------------------------------------------------------------------------
     def on_turn(self, text: str, start: Optional[float], end: float, speaker: Optional[str] = None,

@@ -117,6 +117,9 @@ class FrameStore:
     def width(self, ref: FrameRef) -> int:
         return int(self._width[ref.slot])
 
+    def height(self, ref: FrameRef) -> int:
+        return int(self._height[ref.slot])
+
     def has_crop(self, ref: FrameRef, k: int) -> bool:
         """Whether face k's crop is the one stored for the frame."""
         return int(self._crop_face[ref.slot]) == k

@@ -70,6 +70,7 @@ class Speculation:
         self._pending: list[int] = []  # slots with a crop still to encode
         self._speculated = 0
         self._since_full = 0  # focused frames since the last whole-frame detection
+        self.focus: Optional[tuple[float, float, float, float]] = None  # the last frame's region (None: whole)
         # set by begin_segment: frames stamped before it are not speculated on, and a known
         # person's registered neutral replaces the anchor
         self._segment_start: Optional[float] = None
@@ -98,10 +99,12 @@ class Speculation:
         if (track is not None and self.focus_every >= 2 and track.box is not None
                 and track.lost_frames == 0 and self._since_full < self.focus_every - 1):
             region, min_face = focus_region(track.box, store.track_options.min_size)
+            self.focus = region
             self._since_full += 1
             store.counters.frames_focused += 1
             return store.detector.detect_region(frame.image, region, min_face, frame.channel_order)
         self._since_full = 0
+        self.focus = None
         return store.detector.detect(frame.image, frame.channel_order)
 
     def _queue(self, ref: FrameRef, k: int) -> None:

@@ -19,10 +19,11 @@ from typing import Callable, Iterator, Optional
 
 import numpy as np
 
-from .frame_store import FrameStore
-from .ring_buffer import FrameRing
+from .frame_store import FrameStatus, FrameStore, Processed
+from .ring_buffer import FrameRef, FrameRing
 from .speculation import Speculation
 from .utterance_hint import HintBoard
+from .vision_events import FrameVision, VisionListener
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +75,25 @@ class VisionWorker:
         self._stop = threading.Event()
         self._next = 0  # next ring index to process
         self._thread: Optional[threading.Thread] = None
+        self._listeners: list[VisionListener] = []  # replaced, never mutated: read without the lock
+
+    def add_listener(self, listener: VisionListener) -> None:
+        """Call ``listener`` with a FrameVision after each frame the worker processes."""
+        self._listeners = [*self._listeners, listener]
+
+    def _tell(self, ref: FrameRef, done: Processed) -> None:
+        """(Lock held.) Hand the frame's vision facts to the listeners; a failing one is dropped."""
+        store = self.store
+        ok = done.status == FrameStatus.OK
+        vision = FrameVision(ref.seq, ref.timestamp, done.status.name, store.width(ref) if ok else 0,
+                             store.height(ref) if ok else 0, tuple(store.faces(ref)) if ok else (),
+                             done.pick, self.speculation.focus if ok else None)
+        for listener in self._listeners:
+            try:
+                listener(vision)
+            except Exception:
+                log.exception("vision listener %r failed; it is removed", listener)
+                self._listeners = [x for x in self._listeners if x is not listener]
 
     # --- the pause protocol ---------------------------------------------------------------
     @contextlib.contextmanager
@@ -166,7 +186,13 @@ class VisionWorker:
         for ref in todo[:stride - 1]:
             self.store.mark_strided(ref)
         ref = todo[stride - 1]
-        self._safe(self.speculation.process, ref)
+        try:
+            done = self.speculation.process(ref)
+        except Exception:
+            log.exception("vision worker: process failed")
+        else:
+            if self._listeners:
+                self._tell(ref, done)
         self._next = ref.index + 1
         if self.speculation.pending >= opt.encode_batch:
             self._safe(self.speculation.flush, opt.encode_batch)

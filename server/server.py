@@ -17,7 +17,7 @@ import signal
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Sequence
 
 import zmq
 
@@ -30,6 +30,7 @@ from ugotme.wire.security import SecurityError, ServerCurve, start_authenticator
 from .compat import CLOCKS
 from .engine_api import EngineLike
 from .modes import MODES, Mode
+from .observers import ObservedEngine, Observer
 from .stats import ServerStats
 from .worker import TurnWorker
 
@@ -72,11 +73,14 @@ class ServerOptions:
 class Server:
     """Serve one engine. ``start()`` binds/connects and starts the threads; ``stop()`` ends them.
 
-    The caller owns the engine (and closes it after ``stop()``).
+    The caller owns the engine (and closes it after ``stop()``); the server owns the observers it
+    is given (``observers.Observer``: the recorder, the operator view) and closes them in ``stop()``.
     """
 
-    def __init__(self, engine: EngineLike, options: Optional[ServerOptions] = None) -> None:
-        self.engine = engine
+    def __init__(self, engine: EngineLike, options: Optional[ServerOptions] = None,
+                 observers: Sequence[Observer] = ()) -> None:
+        self._observed = ObservedEngine(engine, observers) if observers else None
+        self.engine: EngineLike = self._observed or engine
         self.options = options or ServerOptions()
         if self.options.compat is not None and self.options.compat not in COMPAT_CHOICES:
             raise ValueError(f"compat {self.options.compat!r} not in {COMPAT_CHOICES}")
@@ -157,6 +161,8 @@ class Server:
             if t.is_alive():
                 log.warning("thread %s did not stop within %.1f s", t.name, timeout)
         self._teardown()
+        if self._observed is not None:
+            self._observed.close()
         log.info("server stopped")
 
     def _teardown(self) -> None:
