@@ -4,6 +4,7 @@ hand each answer to the expression executor, and report what happened."""
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional, Union
@@ -74,8 +75,9 @@ class RobotClient:
         return self.link.send_frame(jpeg, stamp, "jpeg", width, height)
 
     def run(self, turns: Iterable[ScriptTurn], on_outcome: Optional[Callable[[TurnOutcome], None]] = None,
-            warmup_s: float = 0.0, tail_s: float = 0.0) -> RobotReport:
-        """Stream frames and play ``turns`` at their times (seconds after streaming starts)."""
+            warmup_s: float = 0.0, tail_s: float = 0.0, until: Optional[threading.Event] = None) -> RobotReport:
+        """Stream frames and play ``turns`` at their times (seconds after streaming starts), then go
+        on streaming for ``tail_s`` (or until ``until`` is set, if sooner)."""
         report = RobotReport()
         start = time.time()
         self.streamer.start()
@@ -92,7 +94,10 @@ class RobotClient:
                 report.outcomes.append(outcome)
                 if on_outcome is not None:
                     on_outcome(outcome)
-            _sleep_until(time.time() + tail_s)
+            if until is not None:
+                until.wait(tail_s)
+            else:
+                _sleep_until(time.time() + tail_s)
         finally:
             self.streamer.stop()
         stats = self.streamer.stats

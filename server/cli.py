@@ -7,6 +7,8 @@ import logging
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
+
 from ugotme.runtime.errors import UGotMeError
 from ugotme.runtime.jpeg import DEFAULT_MAX_PIXELS, MAX_SIDE
 from ugotme.runtime.ring_buffer import DEFAULT_MAX_FRAME_BYTES
@@ -15,6 +17,7 @@ from ugotme.wire import protocol as P
 from .compat import CLOCKS
 from .server import (COMPAT_CHOICES, COMPAT_FRAME_PORT, COMPAT_TURN_PORT, DEFAULT_FRAME_PORT,
                      DEFAULT_TURN_PORT, Server, ServerOptions, run_until_signal)
+from .view import DEFAULT_VIEW_PORT, OperatorView, ViewOptions, view_token
 
 log = logging.getLogger(__name__)
 
@@ -28,6 +31,7 @@ class ServeOptions:
     precision: str = "auto"
     max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES  # one frame's payload (a ring slot)
     max_frame_pixels: int = DEFAULT_MAX_PIXELS  # one frame's size once decoded
+    view: Optional[ViewOptions] = None  # the live operator page (None: off)
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -66,7 +70,21 @@ def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") 
                         "decoding (a JPEG's from its header): bounds the memory one decode takes (x3 bytes)")
     p.add_argument("--frame-hwm", type=int, default=50,
                    help="frames queued at the receiver before the robot's sends are refused (counted)")
+    add_view_arguments(p, DEFAULT_VIEW_PORT)
+    p.add_argument("--view-host", default="127.0.0.1",
+                   help="address the view binds. Anything but loopback follows the --host rule (--curve-dir or "
+                        "--insecure) and gets a random token in its URL (plain HTTP: keep it on a private network)")
     p.set_defaults(func=_serve)
+
+
+def add_view_arguments(p: argparse.ArgumentParser, const_port: int) -> None:
+    """``--view [PORT]`` and ``--view-fps`` (serve and demo)."""
+    default = f"default {const_port}; 0: any free port" if const_port else "default: any free port"
+    p.add_argument("--view", nargs="?", type=int, const=const_port, default=None, metavar="PORT",
+                   help=f"serve the live operator page (frame, face boxes, dialogue, figures) on PORT "
+                        f"({default}) of 127.0.0.1; the URL is printed")
+    p.add_argument("--view-fps", type=float, default=ViewOptions.max_fps,
+                   help="frames a second pushed to each browser (JPEG as received; more costs bandwidth)")
 
 
 def serve_options(args: argparse.Namespace) -> ServeOptions:
@@ -74,7 +92,12 @@ def serve_options(args: argparse.Namespace) -> ServeOptions:
         raise ValueError("--compat humanoidvle needs --robot HOST")
     if args.max_frame_mb <= 0 or args.max_frame_pixels < 1:
         raise ValueError("--max-frame-mb and --max-frame-pixels must be positive")
-    return ServeOptions(bundle=args.bundle, precision=args.precision,
+    view = None
+    if args.view is not None:
+        host = args.view_host
+        view = ViewOptions(host=host, port=args.view, max_fps=args.view_fps,
+                           token=view_token(host, args.curve_dir is not None, args.insecure))
+    return ServeOptions(bundle=args.bundle, precision=args.precision, view=view,
                         max_frame_bytes=int(args.max_frame_mb * 2**20), max_frame_pixels=args.max_frame_pixels,
                         server=ServerOptions(
         host=args.host, frame_port=args.frame_port, turn_port=args.turn_port, compat=args.compat,
@@ -99,12 +122,22 @@ def _serve(args: argparse.Namespace) -> int:
     except UGotMeError as exc:
         log.error("cannot open bundle %s: %s", opts.bundle, exc)
         return 2
+    view: Optional[OperatorView] = None
     try:
-        server = Server(engine, opts.server).start()
+        view = OperatorView(opts.view).start() if opts.view is not None else None
+        server = Server(engine, opts.server, observers=[view] if view else [])
+        if view is not None:
+            view.attach(stats=server.snapshot, info=server.info)
+        server.start()
     except (UGotMeError, OSError) as exc:
         log.error("cannot start the server: %s", exc)
+        if view is not None:
+            view.close()
         engine.close()
         return 2
+    if view is not None:
+        sys.stdout.write(f"operator view: {view.url}\n")
+        sys.stdout.flush()
     try:
         return run_until_signal(server)
     finally:
@@ -134,4 +167,4 @@ def _keys(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["register", "ServeOptions", "serve_options"]
+__all__ = ["register", "ServeOptions", "serve_options", "add_view_arguments"]

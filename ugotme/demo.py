@@ -8,6 +8,7 @@ import importlib.util
 import logging
 import os
 import sys
+import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Optional, TextIO
@@ -28,6 +29,7 @@ from ugotme.runtime.manifest import DEFAULT_WEIGHTS_KEY, DEFAULT_WEIGHTS_RELPATH
 from ugotme.wire import protocol as P
 from ugotme.server.engine_api import EngineLike, load_engine
 from ugotme.server.server import Server, ServerOptions
+from ugotme.server.view import OperatorView, ViewOptions
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +61,9 @@ class DemoOptions:
     height: int = 720
     turn_timeout_s: float = 20.0
     pace: float = 1.0  # scales the dialogue's times (tests run it faster)
+    view: Optional[int] = None  # serve the operator view on this port (0: any free one); None: off
+    view_fps: float = ViewOptions.max_fps
+    view_hold_s: float = 120.0  # with the view: keep streaming this long after the dialogue, to look
 
 
 def shipped_default_weights() -> Optional[Path]:
@@ -111,21 +116,23 @@ def ensure_bundle(path: Optional[Path], out: TextIO) -> Path:
 
 
 def run_demo(opts: DemoOptions, out: TextIO = sys.stdout,
-             engine_factory: Optional[Callable[[Path], EngineLike]] = None) -> int:
+             engine_factory: Optional[Callable[[Path], EngineLike]] = None,
+             stop: Optional[threading.Event] = None) -> int:
     """Run the demo; returns 0 when every turn was answered. ``engine_factory`` (tests) replaces
-    building the real Engine from the bundle (no bundle is built then unless one is given)."""
+    building the real Engine from the bundle (no bundle is built then unless one is given);
+    ``stop`` set ends the view's hold after the dialogue early (Ctrl-C in `ugotme demo --view`)."""
     if engine_factory is None:
         bundle = ensure_bundle(opts.bundle, out)
         engine = load_engine(bundle)
     else:
         engine = engine_factory(opts.bundle or Path("."))
     try:
-        return _run(engine, opts, out)
+        return _run(engine, opts, out, stop or threading.Event())
     finally:
         engine.close()
 
 
-def _run(engine: EngineLike, opts: DemoOptions, out: TextIO) -> int:
+def _run(engine: EngineLike, opts: DemoOptions, out: TextIO, stop: threading.Event) -> int:
     untrained = list(engine.untrained_components)
     out.write(f"ugotme demo: bundle {engine.bundle_version}, "
               f"{'HumanoidVLE-compatible' if opts.compat else 'native'} protocol on 127.0.0.1\n")
@@ -138,21 +145,39 @@ def _run(engine: EngineLike, opts: DemoOptions, out: TextIO) -> int:
     source = SceneSource(_scene_options(opts))
     stream = StreamOptions(fps=opts.fps, quality=opts.quality)
     executor = LoggingExecutor()
+    view = OperatorView(ViewOptions(port=opts.view, max_fps=opts.view_fps)).start() if opts.view is not None else None
+    observers = [view] if view is not None else []
     if opts.compat:
         robot = CompatRobot(CompatRobotOptions(frame_port=0, turn_port=0, timeout_s=opts.turn_timeout_s))
         server = Server(engine, ServerOptions(compat="humanoidvle", robot_frame_port=robot.frame_port,
-                                              robot_turn_port=robot.turn_port)).start()
+                                              robot_turn_port=robot.turn_port), observers=observers)
         link: object = robot
     else:
-        server = Server(engine, ServerOptions(frame_port=0, turn_port=0)).start()
+        server = Server(engine, ServerOptions(frame_port=0, turn_port=0), observers=observers)
+    if view is not None:
+        view.attach(stats=server.snapshot, info=server.info)
+    try:
+        server.start()
+    except BaseException:
+        if view is not None:
+            view.close()
+        raise
+    if not opts.compat:
         link = NativeLink(LinkOptions(frame_port=server.frame_port, turn_port=server.turn_port,
                                       timeout_s=opts.turn_timeout_s))
+    tail_s = 0.3
+    if view is not None:
+        tail_s = max(tail_s, opts.view_hold_s)
+        out.write(f"Operator view: {view.url}\n  (open it in a browser; after the dialogue the scene goes on "
+                  f"streaming for {tail_s:g} s, Ctrl-C ends it)\n\n")
+        out.flush()
     try:
         if isinstance(link, NativeLink):
             link.describe(timeout_s=10.0)  # handshake: the server is up
         client = RobotClient(link, source, stream, executor, timeout_s=opts.turn_timeout_s)  # type: ignore[arg-type]
         turns = [replace(t, at=t.at * opts.pace, duration=t.duration * opts.pace) for t in DIALOGUE]
-        report = client.run(turns, on_outcome=lambda o: _print_turn(o, out), warmup_s=0.5, tail_s=0.3)
+        report = client.run(turns, on_outcome=lambda o: _print_turn(o, out), warmup_s=0.5, tail_s=tail_s,
+                            until=stop)
         stats = link.stats(timeout_s=10.0).__dict__ if isinstance(link, NativeLink) else server.snapshot()
     finally:
         server.stop()

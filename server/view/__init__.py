@@ -1,0 +1,8 @@
+"""The live operator view (``--view``): a web page, served by the server process, that shows what
+the system sees and answers while it runs (the latest frame with its face boxes, the dialogue with
+each turn's probabilities, live figures), pushed to the browser by Server-Sent Events."""
+
+from .access import DEFAULT_VIEW_PORT, ViewOptions, view_token
+from .view import OperatorView
+
+__all__ = ["OperatorView", "ViewOptions", "view_token", "DEFAULT_VIEW_PORT"]

@@ -1,0 +1,175 @@
+"use strict";
+// The operator view: one EventSource stream (events: hello, frame, turn, reset, figures; fields in
+// docs/PROTOCOL.md). window.ugotmeView counts what was drawn, for people and tests alike.
+(() => {
+  const $ = (id) => document.getElementById(id);
+  const token = new URLSearchParams(location.search).get("token");
+  const query = token ? "?token=" + encodeURIComponent(token) : "";
+  const view = window.ugotmeView = {
+    connected: false, frames: 0, lastSeq: null, boxes: 0, active: false, focus: false,
+    turns: 0, resets: 0, figures: 0, untrained: [],
+  };
+  const img = $("frame");
+  const canvas = $("overlay");
+  let pendingVision = null;
+
+  function el(tag, cls, text) {
+    const node = document.createElement(tag);
+    if (cls) node.className = cls;
+    if (text !== undefined) node.textContent = text;  // never innerHTML: the text is the speaker's
+    return node;
+  }
+
+  function fixed(x, digits) {
+    return typeof x === "number" && isFinite(x) ? x.toFixed(digits) : "-";
+  }
+
+  function clock(epochSeconds) {  // a time.time() stamp as this browser's time of day
+    return new Date(epochSeconds * 1000).toLocaleTimeString();
+  }
+
+  function warnUntrained(names) {
+    if (!names || !names.length) return;
+    view.untrained = names;
+    const box = $("untrained");
+    box.textContent = "Untrained components in this bundle: " + names.join(", ") +
+      ". The emotions shown are NOT meaningful until a trained bundle is served.";
+    box.hidden = false;
+  }
+
+  function drawOverlay(vision) {
+    canvas.width = img.naturalWidth;
+    canvas.height = img.naturalHeight;
+    const ctx = canvas.getContext("2d");
+    ctx.clearRect(0, 0, canvas.width, canvas.height);
+    view.boxes = 0; view.active = false; view.focus = false;
+    if (!vision) return;
+    const sx = canvas.width / vision.width, sy = canvas.height / vision.height;
+    const line = Math.max(2, Math.round(canvas.width / 400));
+    ctx.font = (6 * line) + "px sans-serif";
+    if (vision.focus) {
+      const [x1, y1, x2, y2] = vision.focus;
+      ctx.setLineDash([4 * line, 3 * line]);
+      ctx.strokeStyle = "#4fc3f7"; ctx.lineWidth = line;
+      ctx.strokeRect(x1 * sx, y1 * sy, (x2 - x1) * sx, (y2 - y1) * sy);
+      ctx.setLineDash([]);
+      view.focus = true;
+    }
+    vision.faces.forEach((face, i) => {
+      const [x1, y1, x2, y2] = face.box;
+      const active = i === vision.active;
+      ctx.strokeStyle = ctx.fillStyle = active ? "#3ddc84" : "#ffd54a";
+      ctx.lineWidth = active ? 2 * line : line;
+      ctx.strokeRect(x1 * sx, y1 * sy, (x2 - x1) * sx, (y2 - y1) * sy);
+      const label = (active ? "speaker " : "") + fixed(face.score, 2);
+      ctx.fillText(label, x1 * sx, Math.max(6 * line, y1 * sy - line));
+      view.boxes += 1;
+      view.active = view.active || active;
+    });
+  }
+
+  img.addEventListener("load", () => {
+    drawOverlay(pendingVision);
+    view.frames += 1;
+  });
+
+  function onFrame(d) {
+    pendingVision = d.vision;
+    view.lastSeq = d.seq;
+    img.src = "data:image/jpeg;base64," + d.jpeg;
+    const v = d.vision;
+    const faces = v ? v.faces.length + " face(s)" + (v.seq !== d.seq ? " (from frame " + v.seq + ")" : "") : "no faces yet";
+    $("frame-info").textContent = "frame " + d.seq + " received " + clock(d.received_at) + "; " + faces +
+      (d.reencoded ? "; raw frame shown as JPEG" : "");
+  }
+
+  function bars(labels, probs, chosen) {
+    const grid = el("div", "bars");
+    labels.forEach((label) => {
+      const p = probs[label] || 0;
+      const mark = label === chosen ? " chosen" : "";
+      const track = el("div", "track" + mark);
+      const bar = el("div", "bar");
+      bar.style.width = (100 * p).toFixed(1) + "%";
+      bar.dataset.label = label;
+      bar.dataset.p = String(p);
+      track.appendChild(bar);
+      grid.append(el("span", "label" + mark, label), track, el("span", "value", p.toFixed(2)));
+    });
+    return grid;
+  }
+
+  function onTurn(d) {
+    const r = d.result;
+    const item = el("li", "turn " + (d.from_robot ? "robot" : "human"));
+    item.dataset.turnId = String(r.turn_id);
+    const who = d.from_robot ? "robot" : (d.speaker || "human");
+    item.append(el("div", "who", who + " \u00b7 turn " + r.turn_id + " \u00b7 answered " + clock(d.answered_at) +
+                   " (" + fixed(1000 * (d.answered_at - d.received_at), 0) + " ms)"),
+                el("p", "text", d.text));
+    if (r.emotion) {
+      const answer = el("div", "answer");
+      const anim = (r.expression || "-").split("/").pop();
+      answer.append(el("strong", null, r.emotion), document.createTextNode(" \u2192 play " + anim));
+      const labels = view.labels && view.labels.length ? view.labels : Object.keys(r.probabilities);
+      item.append(answer, bars(labels, r.probabilities, r.emotion));
+      const t = r.timings;
+      const vision = (t.vision_wait_ms || 0) + (t.vision_tail_ms || 0);
+      const faces = r.used_faces ? r.face_frames + " face frames of " + r.frames_in_window : "text only";
+      item.append(el("div", "timings", "server " + fixed(t.total_ms, 0) + " ms (text " +
+        fixed(t.text_encoder_ms, 0) + ", fusion " + fixed(t.fusion_ms, 0) + ", vision " + fixed(vision, 0) +
+        "); " + faces));
+    } else {
+      item.append(el("div", "timings", "context only: no inference"));
+    }
+    if (r.notes && r.notes.length) {
+      const notes = el("ul", "notes");
+      r.notes.forEach((n) => notes.appendChild(el("li", null, n)));
+      item.appendChild(notes);
+    }
+    warnUntrained(r.untrained_components);
+    $("turns").prepend(item);
+    view.turns += 1;
+  }
+
+  function onReset() {
+    $("turns").prepend(el("li", "reset", "\u2014 new dialogue \u2014"));
+    view.resets += 1;
+  }
+
+  function onFigures(d) {
+    const s = d.per_s, lat = d.turn_latency_ms, v = d.view;
+    $("f-received").textContent = fixed(s.received, 1);
+    $("f-decoded").textContent = fixed(s.decoded, 1);
+    $("f-strided").textContent = fixed(s.strided, 1);
+    $("f-dropped").textContent = fixed(s.dropped, 1);
+    $("f-latency").textContent = lat.count ? fixed(lat.p50, 0) + " / " + fixed(lat.p95, 0) + " ms (" + lat.count + " turns)" : "-";
+    $("f-cpu").textContent = fixed(d.cpu_cores, 2);
+    $("f-load").textContent = fixed(d.load_1min, 2);
+    $("f-turns").textContent = String(d.totals.turns_served);
+    $("f-view").textContent = v.connected + " / " + v.events_dropped;
+    view.figures += 1;
+  }
+
+  const handlers = { frame: onFrame, turn: onTurn, reset: onReset, figures: onFigures };
+  const source = new EventSource("events" + query);
+  source.addEventListener("hello", (e) => {
+    const d = JSON.parse(e.data);
+    view.labels = d.labels;
+    $("bundle").textContent = d.server + " \u00b7 bundle " + d.bundle_version + " \u00b7 " + d.mode;
+    warnUntrained(d.untrained_components);
+    $("turns").replaceChildren();  // a reconnect replays the dialogue: start the list afresh
+    view.turns = 0; view.resets = 0;
+  });
+  Object.entries(handlers).forEach(([name, fn]) => {
+    source.addEventListener(name, (e) => fn(JSON.parse(e.data)));
+  });
+  source.onopen = () => {
+    view.connected = true;
+    $("conn").textContent = "live"; $("conn").className = "conn on";
+  };
+  source.onerror = () => {
+    view.connected = false;
+    $("conn").textContent = "reconnecting"; $("conn").className = "conn off";
+  };
+})();
