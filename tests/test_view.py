@@ -316,3 +316,39 @@ def test_demo_prints_the_view_url_and_holds_until_stopped() -> None:
         stop.set()
         runner.join(30)
     assert rc == [0] and "Summary" in out.getvalue()
+
+
+def test_serve_process_with_view_prints_the_url_and_serves_the_page(tmp_path: Path) -> None:
+    """A real `ugotme serve --view 0` process: its printed URL serves the page and the stream;
+    SIGINT stops server and view with code 0."""
+    import select
+    import signal
+    import subprocess
+    import sys
+
+    pytest.importorskip("onnx")  # only to write the stub bundle
+    from stubs.make_stub_bundle import make_stub_bundle
+
+    bundle = make_stub_bundle(tmp_path / "bundle")
+    proc = subprocess.Popen([sys.executable, "-m", "ugotme", "serve", "--bundle", str(bundle), "--frame-port", "0",
+                             "--turn-port", "0", "--view", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], 60)
+        assert ready, "no URL printed within 60 s"
+        line = proc.stdout.readline()
+        assert line.startswith("operator view: http://127.0.0.1:"), line
+        port = int(line.rsplit(":", 1)[1].split("/")[0])
+        assert http_get(port, "/")[0] == 200
+        reader = SSEReader(port)
+        hello = reader.next_event(name="hello").data
+        reader.close()
+        assert hello["bundle_version"] and hello["untrained_components"] and hello["mode"] == "native"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+        assert "server stopped" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
