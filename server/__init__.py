@@ -1,5 +1,6 @@
 """The server beside the robot: the native protocol and the HumanoidVLE-compatible mode (wire
-formats in ``ugotme.wire``), and `ugotme serve` / `keys`. Torch-free."""
+formats in ``ugotme.wire``), its observers and the live operator view (``server/view/``), and
+`ugotme serve` / `keys`. Torch-free."""
 
 from ugotme.wire.protocol import PROTOCOL_VERSION
 

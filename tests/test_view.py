@@ -6,7 +6,6 @@ from __future__ import annotations
 import base64
 import threading
 import time
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Iterator
@@ -214,7 +213,7 @@ def test_frames_are_rate_limited(jpeg: bytes) -> None:
 
 
 def test_a_slow_browser_is_bounded_and_dropped(jpeg: bytes) -> None:
-    v = OperatorView(ViewOptions(port=0, max_fps=50, queue_events=8, send_timeout_s=1.0)).start()
+    v = OperatorView(ViewOptions(port=0, max_fps=50, queue_events=8, send_timeout_s=2.0)).start()
     slow = SSEReader(v.port, rcvbuf=4096)  # never reads after the headers
     fast = SSEReader(v.port)
     try:
@@ -289,6 +288,7 @@ def test_the_page_ships_in_the_package() -> None:
     html = static.joinpath("index.html").read_text()
     assert "view.js{{query}}" in html and "http" not in html.replace("http-equiv", "")  # no CDN, nothing remote
     assert "http" not in static.joinpath("view.js").read_text()
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
     setuptools = pyproject["tool"]["setuptools"]
     assert "ugotme.server.view" in setuptools["packages"]

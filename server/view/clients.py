@@ -124,6 +124,10 @@ class Clients:
             for box in self._outboxes:
                 box.put_frame(event)
 
+    def connected(self) -> int:
+        with self._lock:
+            return len(self._outboxes)
+
     def counts(self) -> ClientCounts:
         with self._lock:
             live = self._outboxes

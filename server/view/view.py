@@ -14,6 +14,7 @@ import threading
 import time
 from collections import deque
 from typing import Any, Callable, Optional
+from urllib.parse import quote
 
 from ugotme.runtime.vision_events import FrameVision
 
@@ -84,7 +85,7 @@ class OperatorView:
         """The page's address, with its token when it has one."""
         host = self.options.host
         host = f"[{host}]" if ":" in host else host
-        query = f"?token={self.options.token}" if self.options.token else ""
+        query = f"?token={quote(self.options.token, safe='')}" if self.options.token else ""
         return f"http://{host}:{self.port}/{query}"
 
     def counts(self) -> ClientCounts:
@@ -155,6 +156,8 @@ class OperatorView:
                 self._clients.broadcast(event)
 
     def _publish_frame(self) -> None:
+        if not self._clients.connected():
+            return  # nobody watching: no encoding (a browser that connects gets the next tick's frame)
         pick = self._state.pick_frame()
         data = frame_data(pick) if pick is not None else None
         if data is None:
