@@ -295,23 +295,29 @@ def test_the_page_ships_in_the_package() -> None:
     assert "static/*" in setuptools["package-data"]["ugotme.server.view"]
 
 
-def test_demo_prints_the_view_url_and_holds_until_stopped() -> None:
+@pytest.mark.parametrize("compat", [False, True], ids=["native", "compat"])
+def test_demo_prints_the_view_url_and_holds_until_stopped(compat: bool) -> None:
     import io
     import re
 
     from ugotme.demo import DemoOptions, run_demo
 
     out, stop, rc = io.StringIO(), threading.Event(), []
-    opts = DemoOptions(width=640, height=360, pace=0.2, view=0, view_hold_s=60)
+    opts = DemoOptions(compat=compat, width=640, height=360, pace=0.2, view=0, view_hold_s=60)
     runner = threading.Thread(target=lambda: rc.append(run_demo(opts, out, lambda _: FakeEngine(), stop=stop)))
     runner.start()
     try:
         assert wait_for(lambda: "Operator view: http://127.0.0.1:" in out.getvalue(), timeout=20)
         url = re.search(r"Operator view: (http://\S+)", out.getvalue()).group(1)
         port = int(url.rsplit(":", 1)[1].split("/")[0])
-        assert wait_for(lambda: "Summary" in out.getvalue() or "robot:" in out.getvalue(), timeout=30)
+        assert wait_for(lambda: "robot:" in out.getvalue(), timeout=30)
         assert http_get(port, "/")[0] == 200
-        assert "Summary" not in out.getvalue() or rc  # still holding, unless it finished already
+        reader = SSEReader(port)
+        hello = reader.next_event(name="hello").data
+        turn = reader.next_event(name="turn", timeout=30).data  # the dialogue so far, or as it comes
+        reader.close()
+        assert hello["mode"] == ("compat-humanoidvle" if compat else "native") and turn["text"]
+        assert "Summary" not in out.getvalue() and not rc  # the dialogue is over or under way: still holding
     finally:
         stop.set()
         runner.join(30)
