@@ -81,6 +81,8 @@ def test_stream_over_a_real_socket(view: OperatorView, jpeg: bytes) -> None:
         assert hello.data["bundle_version"] == "fake-1" and hello.data["untrained_components"] == ["fusion"]
         assert len(hello.data["labels"]) == 7 and hello.data["max_fps"] == 20
         face = FaceBox((100.0, 80.0, 300.0, 320.0), 0.99, ((0.0, 0.0),) * 5)
+        side = FaceBox((420.0, 60.0, 500.0, 160.0), 0.9, ((0.0, 0.0),) * 5)
+        view.on_vision(FrameVision(2, 10.08, "OK", 512, 512, (side, face), 1, None))  # a whole-frame pass
         view.on_frame(_frame(3, jpeg))
         view.on_vision(FrameVision(3, 10.12, "OK", 512, 512, (face,), 0, (50.0, 40.0, 400.0, 450.0)))
         turn = _turn()
@@ -95,6 +97,7 @@ def test_stream_over_a_real_socket(view: OperatorView, jpeg: bytes) -> None:
         assert frame["seq"] == 3 and frame["vision"]["seq"] == 3 and frame["vision"]["active"] == 0
         assert frame["vision"]["faces"] == [{"box": [100.0, 80.0, 300.0, 320.0], "score": 0.99}]
         assert frame["vision"]["focus"] == [50.0, 40.0, 400.0, 450.0]
+        assert frame["whole"]["seq"] == 2 and len(frame["whole"]["faces"]) == 2  # the faces outside the focus
         assert (t["text"], t["speaker"], t["from_robot"]) == ("I am so happy today!", "Ann", False)
         assert t["result"]["emotion"] == "joy" and t["result"]["probabilities"] == turn.result.probabilities
         assert t["result"]["untrained_components"] == ["fusion"] and "total_ms" in t["result"]["timings"]

@@ -70,7 +70,8 @@ def frame_data(pick: FramePick) -> Optional[dict[str, Any]]:
     f = pick.frame
     return {"seq": f.seq, "stamp": f.timestamp, "received_at": f.received_at, "format": f.fmt,
             "reencoded": f.fmt != FORMAT_JPEG, "jpeg": base64.b64encode(jpeg).decode("ascii"),
-            "vision": _vision_data(pick.vision) if pick.vision is not None else None}
+            "vision": _vision_data(pick.vision) if pick.vision is not None else None,
+            "whole": _vision_data(pick.whole) if pick.whole is not None else None}
 
 
 def turn_data(t: TurnAnswered) -> dict[str, Any]:

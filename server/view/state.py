@@ -23,10 +23,13 @@ _PENDING_MAX = 1024  # turns/resets waiting for the publisher (it drains them ev
 @dataclass(frozen=True)
 class FramePick:
     """The frame to show and the vision result drawn over it (None: none yet).
-    ``vision.seq != frame.seq`` when no recent frame had its own result (the worker lags)."""
+    ``vision.seq != frame.seq`` when no recent frame had its own result (the worker lags).
+    ``whole``: the latest whole-frame result when ``vision`` searched a focus region only (its
+    faces outside the region are the ones the focus pass did not look for)."""
 
     frame: FrameReceived
     vision: Optional[FrameVision]
+    whole: Optional[FrameVision] = None
 
 
 class ViewState:
@@ -37,6 +40,7 @@ class ViewState:
         self._frames: deque[FrameReceived] = deque(maxlen=_FRAMES_KEPT)
         self._visions: OrderedDict[tuple[int, float], FrameVision] = OrderedDict()  # (seq, stamp)
         self._latest_vision: Optional[FrameVision] = None
+        self._latest_whole: Optional[FrameVision] = None  # the last result of a whole-frame pass
         self._pending: deque[Union[TurnAnswered, DialogueReset]] = deque(maxlen=_PENDING_MAX)
         self._shown_seq: Optional[int] = None
         self._shown_at: Optional[float] = None
@@ -55,6 +59,8 @@ class ViewState:
             while len(self._visions) > _VISIONS_KEPT:
                 self._visions.popitem(last=False)
             self._latest_vision = vision
+            if vision.focus is None and vision.status == "OK":
+                self._latest_whole = vision
 
     def add_event(self, event: Union[TurnAnswered, DialogueReset]) -> None:
         with self._lock:
@@ -77,6 +83,8 @@ class ViewState:
                          if (f.seq, f.timestamp) in self._visions), None)
             if pick is None:
                 pick = FramePick(self._frames[-1], self._latest_vision)
+            if pick.vision is not None and pick.vision.focus is not None and self._latest_whole is not None:
+                pick = FramePick(pick.frame, pick.vision, self._latest_whole)
             vision_seq = pick.vision.seq if pick.vision is not None else None
             key = (pick.frame.seq, pick.frame.received_at, vision_seq)
             if key == (self._shown_seq, self._shown_at, self._vision_of_shown):

@@ -11,7 +11,7 @@
   };
   const img = $("frame");
   const canvas = $("overlay");
-  let pendingVision = null;
+  let pendingVision = null, pendingWhole = null;
 
   function el(tag, cls, text) {
     const node = document.createElement(tag);
@@ -37,16 +37,42 @@
     box.hidden = false;
   }
 
-  function drawOverlay(vision) {
+  function inside(box, region) {  // the box's centre lies in the region
+    const cx = (box[0] + box[2]) / 2, cy = (box[1] + box[3]) / 2;
+    return cx >= region[0] && cx <= region[2] && cy >= region[1] && cy <= region[3];
+  }
+
+  function label(ctx, text, x, y, line) {  // text on a dark strip above the box, readable on any face
+    const w = ctx.measureText(text).width + 2 * line, h = 7 * line;
+    const top = Math.max(0, y - h);
+    const colour = ctx.fillStyle;
+    ctx.fillStyle = "rgba(0, 0, 0, 0.6)";
+    ctx.fillRect(x, top, w, h);
+    ctx.fillStyle = colour;
+    ctx.fillText(text, x + line, top + h - 1.5 * line);
+  }
+
+  function drawOverlay(vision, whole) {
     canvas.width = img.naturalWidth;
     canvas.height = img.naturalHeight;
     const ctx = canvas.getContext("2d");
     ctx.clearRect(0, 0, canvas.width, canvas.height);
-    view.boxes = 0; view.active = false; view.focus = false;
+    view.boxes = 0; view.active = false; view.focus = false; view.wholeBoxes = 0;
     if (!vision) return;
     const sx = canvas.width / vision.width, sy = canvas.height / vision.height;
     const line = Math.max(2, Math.round(canvas.width / 400));
     ctx.font = (6 * line) + "px sans-serif";
+    if (vision.focus && whole) {  // faces the focus pass did not search: from the last whole-frame pass
+      ctx.setLineDash([line, 2 * line]);
+      ctx.strokeStyle = ctx.fillStyle = "#ffd54a"; ctx.lineWidth = line;
+      whole.faces.filter((f) => !inside(f.box, vision.focus)).forEach((face) => {
+        const [x1, y1, x2, y2] = face.box;
+        ctx.strokeRect(x1 * sx, y1 * sy, (x2 - x1) * sx, (y2 - y1) * sy);
+        label(ctx, "frame " + whole.seq, x1 * sx, y1 * sy, line);
+        view.wholeBoxes += 1;
+      });
+      ctx.setLineDash([]);
+    }
     if (vision.focus) {
       const [x1, y1, x2, y2] = vision.focus;
       ctx.setLineDash([4 * line, 3 * line]);
@@ -61,24 +87,30 @@
       ctx.strokeStyle = ctx.fillStyle = active ? "#3ddc84" : "#ffd54a";
       ctx.lineWidth = active ? 2 * line : line;
       ctx.strokeRect(x1 * sx, y1 * sy, (x2 - x1) * sx, (y2 - y1) * sy);
-      const label = (active ? "speaker " : "") + fixed(face.score, 2);
-      ctx.fillText(label, x1 * sx, Math.max(6 * line, y1 * sy - line));
+      const text = (active ? "speaker " : "") + fixed(face.score, 2);
+      label(ctx, text, x1 * sx, y1 * sy, line);
       view.boxes += 1;
       view.active = view.active || active;
     });
   }
 
   img.addEventListener("load", () => {
-    drawOverlay(pendingVision);
+    drawOverlay(pendingVision, pendingWhole);
     view.frames += 1;
   });
 
   function onFrame(d) {
     pendingVision = d.vision;
+    pendingWhole = d.whole;
     view.lastSeq = d.seq;
     img.src = "data:image/jpeg;base64," + d.jpeg;
     const v = d.vision;
-    const faces = v ? v.faces.length + " face(s)" + (v.seq !== d.seq ? " (from frame " + v.seq + ")" : "") : "no faces yet";
+    let faces = "no faces yet";
+    if (v) {
+      faces = v.faces.length + " face(s)" + (v.focus ? " in the focus region" : "") +
+        (v.seq !== d.seq ? " (from frame " + v.seq + ")" : "");
+      if (v.focus && d.whole) faces += "; outside it, faces of whole-frame pass " + d.whole.seq;
+    }
     $("frame-info").textContent = "frame " + d.seq + " received " + clock(d.received_at) + "; " + faces +
       (d.reencoded ? "; raw frame shown as JPEG" : "");
   }
