@@ -13,10 +13,15 @@ stages together (docs/ARCHITECTURE.md has the diagram):
 * a frame: ``push_frame`` -> ``FrameRing`` (the frame check, one copy, never waits) ->
   ``VisionWorker`` (its thread) -> ``Speculation`` -> ``FrameStore`` (decode, detect, track, crop,
   encode per slot);
-* a human turn: ``TurnPath.text_states`` (tokenizer, text encoder) while the worker finishes its
-  frame in flight -> the worker paused -> ``turn_faces`` over the window's frames (the tail the
-  worker had not reached, bounded under load) -> ``TurnPath.answer`` (fusion, policy) -> one
-  ``TurnResult``; robot turns join the dialogue context and are answered at once;
+* a human turn: the worker parks at once (mid-frame at a checkpoint) -> ``TurnPath.prompt`` ->
+  the speculative encoding of that exact prompt (``TextSpeculator``, from interim transcripts)
+  or the text encoder on both cores -> the worker's frame in flight finished, the vision lock ->
+  ``turn_faces`` over the window's frames (the tail the worker had not reached, bounded under load;
+  only counted when faces do not reach the fusion, whose text-only answer came first) ->
+  ``TurnPath.answer`` (fusion, policy) -> one ``TurnResult``; robot turns join the dialogue
+  context and are answered at once;
+* partials: ``on_partial`` hands an interim transcript to the ``TextSpeculator`` (its thread, one
+  core) and returns at once;
 * hints: ``begin_utterance`` and every turn's end post to the ``HintBoard``; the worker re-anchors
   its speculation on them, and a turn starting within ``hint_tolerance`` of one starts there, so
   its streamed embeddings are reused (the result equals the no-worker path's for the same frames).
@@ -35,6 +40,7 @@ inside inference) leaves the context as it was.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -51,17 +57,21 @@ from .errors import TurnError, UGotMeError
 from .face_encoder import FaceEncoder
 from .face_preprocess import FacePreprocessor, NeutralNormaliser
 from .frame_store import FrameStore, NeutralFaceError
+from .fusion import Fusion
 from .jpeg import decode_frame
-from .manifest import ROLE_FACE, Manifest
+from .manifest import ROLE_FACE, ROLE_FUSION, ROLE_TEXT, Manifest
 from .mtcnn import DetectorOptions, FaceDetector
 from .notes import Note, NoteCode
 from .policy import ExpressionPolicy
 from .results import StageTimings, TurnResult
 from .ring_buffer import FrameRing
+from .sessions import SessionOptions, make_session
 from .speculation import Speculation
 from .text import Turn
+from .text_encoder import TextEncoder
+from .text_speculation import PartialCounters, SpeculationSessions, TextSpeculator
 from .turn_faces import TurnFaceRequest, face_notes, turn_faces
-from .turn_path import TurnPath
+from .turn_path import TextStates, TurnPath
 from .turn_window import finite_seconds, turn_window
 from .utterance_hint import HintBoard, HintMatch, UtteranceHint
 from .vision_events import VisionListener
@@ -116,6 +126,8 @@ class Engine:
                   if options.policy_table else ExpressionPolicy(seed=options.seed))
         self._turns = TurnPath(bundle, context_turns=options.context_turns, prompt=options.prompt,
                                max_frames=max_frames, policy=policy)
+        self._speculator = (TextSpeculator(self._turns, self._speculation_sessions, self._store.dim)
+                            if options.speculate else None)
         self._tally = TurnTally()
         self._turn_lock = threading.Lock()  # serialises turns, reset, register_neutral
         self._turn_id = 0
@@ -137,6 +149,17 @@ class Engine:
         self._turns.warm_up(emb)
         log.info("warm-up at %d tokens and %d face slots: %.0f ms", self._turns.text_tokens, max_frames,
                  (time.perf_counter() - t0) * 1e3)
+
+    def _speculation_sessions(self) -> SpeculationSessions:
+        """(Speculation thread, first partial.) One-thread sessions of the text encoder, and of the
+        fusion when faces do not reach it (its text-only answer is then speculated too)."""
+        b, opt = self._bundle, self.options
+        so = SessionOptions(intra_op_threads=opt.speculate_threads, allow_spinning=opt.allow_spinning)
+        text = TextEncoder(make_session(b.path / b.chosen[ROLE_TEXT].file, so), b.manifest.graphs[ROLE_TEXT])
+        fusion = None if self._faces_into_fusion else Fusion(
+            make_session(b.path / b.chosen[ROLE_FUSION].file, so), b.manifest.graphs[ROLE_FUSION],
+            b.manifest.fusion)
+        return SpeculationSessions(text, fusion)
 
     @classmethod
     def from_bundle(cls, path: Union[str, Path], options: Optional[EngineOptions] = None) -> "Engine":
@@ -196,6 +219,14 @@ class Engine:
         self._worker.add_listener(listener)
 
     # --- turns ------------------------------------------------------------------------------
+    def on_partial(self, text: str, speaker: Optional[str] = None) -> None:
+        """An interim transcript of the utterance being spoken (streaming ASR): its prompt is
+        encoded speculatively (newest wins); returns at once. Raises TurnError when invalid."""
+        self._check_open()
+        turn = self._turns.admit(text, speaker, False)
+        if self._speculator is not None:
+            self._speculator.submit(turn)
+
     def on_turn(self, text: str, start: Optional[float], end: float, speaker: Optional[str] = None,
                 from_robot: bool = False, duration: Optional[float] = None,
                 person_id: Optional[str] = None) -> TurnResult:
@@ -233,9 +264,16 @@ class Engine:
         timings = StageTimings()
         notes = match.notes(start, self._neutral)
         request = self._face_request(match)
-        with self._worker.paused() as pause:  # the text path runs while the worker ends its frame
-            text = self._turns.text_states(turn)
+        with self._worker.paused() as pause:  # the worker parks at once: the graphs get both cores
+            try:
+                text, probs = self._text_states(turn, notes)
+            finally:
+                if self._speculator is not None:
+                    self._speculator.release()
             timings.tokenize_ms, timings.text_encoder_ms = text.tokenize_ms, text.encode_ms
+            early = None
+            if not self._faces_into_fusion:  # text alone: answered before the vision lock
+                early = self._turns.answer(text, np.zeros((0, self._store.dim), np.float32), probs)
             timings.vision_wait_ms = pause.wait()
             t = time.perf_counter()
             refs = self._ring.window(match.start, end)
@@ -243,7 +281,7 @@ class Engine:
             self._worker.end_stream(end)
             timings.vision_tail_ms = (time.perf_counter() - t) * 1e3
             fused = faces.embeddings if self._faces_into_fusion else faces.embeddings[:0]
-            answer = self._turns.answer(text, fused)
+            answer = early or self._turns.answer(text, fused)
         timings.fusion_ms, timings.policy_ms = answer.fusion_ms, answer.policy_ms
         notes.extend(faces.notes)
         notes.extend(face_notes(faces, fused=self._faces_into_fusion, use_faces=self.options.use_faces,
@@ -259,6 +297,19 @@ class Engine:
         log.debug("turn %d: %s (%d faces, %.1f ms)", turn_id, answer.emotion, len(fused), timings.total_ms)
         return result
 
+    def _text_states(self, turn: Turn, notes: list[Note]) -> tuple[TextStates, Optional[np.ndarray]]:
+        """The turn's text states: the speculative encoding of its exact prompt (its ms: the wait
+        for it) or the text encoder now; and the text-only probabilities when speculated too."""
+        prompt = self._turns.prompt(turn)
+        if self._speculator is None:
+            return self._turns.encode(prompt), None
+        done, waited_ms = self._speculator.claim(prompt)
+        if done is None:
+            return self._turns.encode(prompt), None
+        notes.append(Note(NoteCode.SPECULATIVE_TEXT))
+        return dataclasses.replace(done.states, tokenize_ms=prompt.tokenize_ms, encode_ms=waited_ms), \
+            done.probabilities
+
     def _face_request(self, match: HintMatch) -> TurnFaceRequest:
         opt = self.options
         bounded = opt.bounded_tail
@@ -268,7 +319,8 @@ class Engine:
             neutral_id=match.person_id, neutral_anchor=opt.neutral_anchor,
             tail_limit=opt.tail_max_frames if bounded else None,
             tail_limit_with_faces=opt.tail_max_frames_with_faces if bounded else None,
-            face_limit=opt.tail_max_faces if bounded else None)
+            face_limit=opt.tail_max_faces if bounded else None,
+            process_tail=self._faces_into_fusion or not bounded)
 
     # --- neutral faces, reset, stats, close ---------------------------------------------------
     def register_neutral(self, person_id: str, image: Buffer, fmt: str = "jpeg",
@@ -300,18 +352,27 @@ class Engine:
 
     def stats(self) -> EngineStats:
         """A snapshot of every stage's counters (plain ints: the worker need not stop)."""
+        partials = self._speculator.counters() if self._speculator is not None else PartialCounters()
         return EngineStats.merge(self._ring, self._store.counters, self._tally.snapshot(), self._hints,
-                                 self._worker.running, self.manifest.untrained_components)
+                                 self._worker.running, self.manifest.untrained_components, partials,
+                                 frames_parked=self._worker.parks)
 
     def wait_idle(self, timeout: float = 10.0) -> bool:
-        """Block until the worker has processed every frame pushed so far (tests, offline runs)."""
-        return self._worker.wait_idle(timeout)
+        """Block until the worker has processed every frame pushed so far and every partial given
+        is encoded or superseded (tests, offline runs)."""
+        t0 = time.monotonic()
+        ok = self._worker.wait_idle(timeout)
+        if self._speculator is not None:
+            ok = self._speculator.wait_idle(max(0.0, timeout - (time.monotonic() - t0))) and ok
+        return ok
 
     def close(self) -> None:
         """Stop the worker thread and release the sessions (call it, or use ``with``)."""
         if self._closed:
             return
         self._closed = True
+        if self._speculator is not None:
+            self._speculator.stop()
         self._worker.stop()
         self._bundle.sessions.clear()
 

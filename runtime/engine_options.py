@@ -63,6 +63,8 @@ class EngineOptions:
     track_max_lost: int = 12  # frames without the speaker before the track is dropped
     prompt: Prompt = "deployment"  # prompt template: without speaker names, or with them (training)
     use_faces: UseFaces = "auto"  # feed faces to the fusion only when the face encoder is trained ("auto")
+    speculate: bool = True  # encode interim transcripts (on_partial) while the person speaks
+    speculate_threads: int = 1  # intra-op threads of the speculation sessions (made on the first partial)
 
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
@@ -77,6 +79,8 @@ class EngineOptions:
             raise ValueError(f"max_frames must be >= 1, got {self.max_frames}")
         if isinstance(self.focus_every, bool) or not isinstance(self.focus_every, int) or self.focus_every < 0:
             raise ValueError(f"focus_every must be an int >= 0, got {self.focus_every!r}")
+        if self.speculate_threads < 1:
+            raise ValueError(f"speculate_threads must be >= 1, got {self.speculate_threads}")
         if self.stride_backlog < 1 or self.encode_batch < 1 or self.tail_max_frames < 0:
             raise ValueError("stride_backlog and encode_batch must be >= 1, tail_max_frames >= 0")
         if self.tail_max_frames_with_faces < 0:

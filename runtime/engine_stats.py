@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field
 
 from .frame_store import VisionCounters
 from .ring_buffer import FrameRing
+from .text_speculation import PartialCounters
 from .utterance_hint import HintBoard
 
 __all__ = ["EngineStats", "TurnCounters"]
@@ -42,7 +43,7 @@ class TurnTally:
 
 
 @dataclass
-class EngineStats(VisionCounters, TurnCounters):
+class EngineStats(VisionCounters, TurnCounters, PartialCounters):
     """Counters since start-up (a snapshot merged from each stage's own)."""
 
     frames_received: int = 0
@@ -52,12 +53,15 @@ class EngineStats(VisionCounters, TurnCounters):
     hints_used: int = 0  # human turns whose start matched the latest hint
     follow_on_turns: int = 0  # human turns whose start matched the previous turn's end
     worker_running: bool = False
+    frames_parked: int = 0  # frames the vision worker parked mid-way (at a checkpoint) for a turn
     untrained_components: list[str] = field(default_factory=list)
 
     @classmethod
     def merge(cls, ring: FrameRing, vision: VisionCounters, turns: TurnCounters, hints: HintBoard,
-              worker_running: bool, untrained: list[str]) -> "EngineStats":
-        return cls(**asdict(vision), **asdict(turns), frames_received=ring.received, frames_refused=ring.refused,
+              worker_running: bool, untrained: list[str], partials: PartialCounters = PartialCounters(),
+              frames_parked: int = 0) -> "EngineStats":
+        return cls(**asdict(vision), **asdict(turns), **asdict(partials), frames_parked=frames_parked,
+                   frames_received=ring.received, frames_refused=ring.refused,
                    out_of_order_frames=ring.out_of_order, utterance_hints=hints.posted, hints_used=hints.used,
                    follow_on_turns=hints.follow_ons, worker_running=worker_running,
                    untrained_components=list(untrained))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from typing import Callable
 
 import numpy as np
 import onnxruntime as ort
@@ -31,6 +32,8 @@ class FaceEncoder:
         self.face_shape = tuple(int(d) for d in spec.inputs[0].shape[1:])
         self.dim = int(spec.outputs[0].shape[-1])
         self.max_batch = max(1, int(max_batch))
+        # called before each batch so the vision worker can yield to a turn between batches
+        self.checkpoint: Callable[[], None] = _no_checkpoint
 
     def encode(self, faces: np.ndarray) -> np.ndarray:
         """faces (N, 3, S, S) float32 -> embeddings (N, D) float32; N == 0 gives (0, D)."""
@@ -39,8 +42,13 @@ class FaceEncoder:
         n = len(faces)
         if n == 0:
             return np.zeros((0, self.dim), np.float32)
-        if n <= self.max_batch:
-            return self.session.run([self.output], {self.input: np.ascontiguousarray(faces)})[0]
-        parts = [self.session.run([self.output], {self.input: np.ascontiguousarray(faces[i:i + self.max_batch])})[0]
-                 for i in range(0, n, self.max_batch)]
-        return np.concatenate(parts, axis=0)
+        parts = []
+        for i in range(0, n, self.max_batch):
+            self.checkpoint()
+            batch = np.ascontiguousarray(faces[i:i + self.max_batch])
+            parts.append(self.session.run([self.output], {self.input: batch})[0])
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=0)
+
+
+def _no_checkpoint() -> None:
+    """The default checkpoint: nothing to yield to."""

@@ -39,7 +39,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import cv2
 import numpy as np
@@ -130,6 +130,8 @@ class FaceDetector:
         self._level_buffer = np.empty(0, np.float32)  # reused P-Net input storage
         self._integral = np.empty((0, 0, 3), np.int32)  # reused summed-area table
         self._plans: dict[tuple[int, int], list[tuple[float, int, int]]] = {}
+        # called between cascade stages so the vision worker can yield to a turn mid-frame
+        self.checkpoint: Callable[[], None] = _no_checkpoint
 
     @classmethod
     def from_bundle(cls, bundle: Bundle, options: DetectorOptions = DetectorOptions()) -> "FaceDetector":
@@ -262,6 +264,7 @@ class FaceDetector:
         # Stage 1: P-Net over the pyramid.
         per_level = []
         for scale, lh, lw in plan:
+            self.checkpoint()
             x = self._level_buffer[:3 * lh * lw].reshape(1, 3, lh, lw)
             if integral is not None:
                 level = bx.area_resize_image(integral, lh, lw)
@@ -283,6 +286,7 @@ class FaceDetector:
             integral = self._integral_of(image)
 
         # Stage 2: R-Net on 24x24 crops.
+        self.checkpoint()
         boxes, crops = self._crops(integral, boxes, w, h, self._rnet.crop, ch)
         if len(boxes) == 0:
             return empty
@@ -296,6 +300,7 @@ class FaceDetector:
             return empty
 
         # Stage 3: O-Net on 48x48 crops, landmarks, final NMS.
+        self.checkpoint()
         boxes, crops = self._crops(integral, boxes, w, h, self._onet.crop, ch)
         if len(boxes) == 0:
             return empty
@@ -334,6 +339,10 @@ class FaceDetector:
         crops = bx.area_resize_windows(integral, windows, size, size)  # (N, size, size, 3)
         out = np.empty((len(boxes), 3, size, size), np.float32)
         return boxes, self._normalise(crops[:, :, :, ch].transpose(0, 3, 1, 2), out)
+
+
+def _no_checkpoint() -> None:
+    """The default checkpoint: nothing to yield to."""
 
 
 def _face_boxes(boxes: np.ndarray, points: np.ndarray) -> list[FaceBox]:

@@ -27,6 +27,7 @@ class NoteCode(enum.Enum):
     TRACK_REACQUIRED = "track_reacquired"
     TAIL_FACES_LIMITED = "tail_faces_limited"
     SEGMENT_NEUTRAL = "segment_neutral"
+    SPECULATIVE_TEXT = "speculative_text"
 
 
 _TEXT: dict[NoteCode, str] = {
@@ -44,6 +45,7 @@ _TEXT: dict[NoteCode, str] = {
     NoteCode.TAIL_FACES_LIMITED: "{needed} faces needed encoding at the turn's end (> tail_max_faces "
                                  "{limit}): {used} of them, spread over the turn, were used",
     NoteCode.SEGMENT_NEUTRAL: "neutral face: the speaker's first face since the previous turn (segment)",
+    NoteCode.SPECULATIVE_TEXT: "text encoded from an interim transcript while the person spoke (same prompt)",
 }
 
 

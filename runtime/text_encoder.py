@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from typing import Optional
 
 import numpy as np
 import onnxruntime as ort
@@ -28,9 +29,10 @@ class TextEncoder:
         self.output = spec.outputs[0].name
         self.hidden = int(spec.outputs[0].shape[-1]) if isinstance(spec.outputs[0].shape[-1], int) else None
 
-    def encode(self, ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """ids, mask (B, T) int64 -> (B, T, H) float32."""
+    def encode(self, ids: np.ndarray, mask: np.ndarray, run_options: Optional[ort.RunOptions] = None) -> np.ndarray:
+        """ids, mask (B, T) int64 -> (B, T, H) float32 (``run_options``: lets another thread cancel
+        the run with ``terminate``)."""
         if ids.ndim != 2 or ids.shape != mask.shape or ids.dtype != np.int64 or mask.dtype != np.int64:
             raise ValueError(f"ids and mask must be (B, T) int64, got {ids.shape} {ids.dtype} / "
                              f"{mask.shape} {mask.dtype}")
-        return self.session.run([self.output], {self.ids_name: ids, self.mask_name: mask})[0]
+        return self.session.run([self.output], {self.ids_name: ids, self.mask_name: mask}, run_options)[0]

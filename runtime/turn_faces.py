@@ -54,6 +54,8 @@ class TurnFaceRequest:
     tail_limit: at most this many unprocessed frames are processed now (spread uniformly; the
       others marked strided); None: all. tail_limit_with_faces: the same bound when the processed
       frames already hold a speaker face. face_limit: at most this many faces encoded now; None: all.
+    process_tail: False: frames the worker has not reached are left to it and counted as skipped
+      (a turn that does not fuse faces only counts them: no detection at its end).
     """
 
     max_frames: int
@@ -64,6 +66,7 @@ class TurnFaceRequest:
     tail_limit: Optional[int] = None
     tail_limit_with_faces: Optional[int] = None
     face_limit: Optional[int] = None
+    process_tail: bool = True
 
 
 @dataclass
@@ -120,7 +123,7 @@ class _Window:
 def _track_window(store: FrameStore, refs: list[FrameRef], req: TurnFaceRequest) -> _Window:
     """Process the unreached frames (within the tail limits) and run the window track."""
     notes: list[Note] = []
-    todo = [ref for ref in refs if not store.has(ref)]
+    todo = [ref for ref in refs if not store.has(ref)] if req.process_tail else []
     tail_limit = req.tail_limit
     if todo and req.tail_limit_with_faces is not None and any(store.has_any_crop(r) for r in refs):
         tail_limit = (req.tail_limit_with_faces if tail_limit is None
@@ -146,7 +149,7 @@ def _track_window(store: FrameStore, refs: list[FrameRef], req: TurnFaceRequest)
             k = done.pick
         else:
             status = store.status(ref)
-            if status == FrameStatus.STRIDED:
+            if status == FrameStatus.STRIDED or (status == FrameStatus.EMPTY and not req.process_tail):
                 strided += 1
                 continue
             if status != FrameStatus.OK:

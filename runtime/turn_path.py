@@ -10,9 +10,10 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
+import onnxruntime as ort
 
 from ugotme.errors import TextInputError
 from ugotme.text_check import check_text
@@ -29,7 +30,21 @@ from .text_encoder import TextEncoder
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TurnPath", "TextStates", "Answer"]
+__all__ = ["TurnPath", "Prompt", "TextStates", "Answer"]
+
+
+@dataclass(frozen=True)
+class Prompt:
+    """One turn's text-encoder input: ids, mask (1, T) int64 (context + prompt, truncated, padded)."""
+
+    ids: np.ndarray
+    mask: np.ndarray
+    tokenize_ms: float
+
+    @property
+    def key(self) -> bytes:
+        """Identifies the input exactly (a speculative encoding is reused only for the same key)."""
+        return self.ids.tobytes() + self.mask.tobytes()
 
 
 @dataclass(frozen=True)
@@ -97,24 +112,40 @@ class TurnPath:
         face_emb, face_mask = pad_faces(face_embeddings, m.fusion)
         self.fusion.logits(states, mask, face_emb, face_mask)
 
-    def text_states(self, turn: Turn) -> TextStates:
-        """Tokenise ``turn`` with the context and run the text encoder."""
+    def prompt(self, turn: Turn, context: Optional[Sequence[Turn]] = None) -> Prompt:
+        """Tokenise ``turn`` with the dialogue context (``context``: these turns instead)."""
         m: Manifest = self.manifest
         t = time.perf_counter()
-        ids = build_input_ids(self.tokenizer, self.context.turns, turn, self.template,
-                              self.text_cfg)[-self.text_tokens:]
+        turns = self.context.turns if context is None else list(context)
+        ids = build_input_ids(self.tokenizer, turns, turn, self.template, self.text_cfg)[-self.text_tokens:]
         pad_to = self.text_tokens if m.fusion.padding == "exact" else None
         ids2, mask2 = pad_batch([ids], pad_to, m.text.pad_id)
-        t1 = time.perf_counter()
-        states = self.text.encode(ids2, mask2)
-        return TextStates(states, mask2, (t1 - t) * 1e3, (time.perf_counter() - t1) * 1e3)
+        return Prompt(ids2, mask2, (time.perf_counter() - t) * 1e3)
 
-    def answer(self, text: TextStates, face_embeddings: np.ndarray) -> Answer:
-        """Fusion + softmax, then the expression for the most probable emotion."""
+    def encode(self, prompt: Prompt, encoder: Optional[TextEncoder] = None,
+               run_options: Optional[ort.RunOptions] = None) -> TextStates:
+        """Run the text encoder (``encoder``: another session of the same graph) on ``prompt``."""
         t = time.perf_counter()
+        enc = encoder or self.text
+        states = (enc.encode(prompt.ids, prompt.mask) if run_options is None
+                  else enc.encode(prompt.ids, prompt.mask, run_options))
+        return TextStates(states, prompt.mask, prompt.tokenize_ms, (time.perf_counter() - t) * 1e3)
+
+    def text_states(self, turn: Turn) -> TextStates:
+        """Tokenise ``turn`` with the context and run the text encoder."""
+        return self.encode(self.prompt(turn))
+
+    def fuse(self, text: TextStates, face_embeddings: np.ndarray, fusion: Optional[Fusion] = None) -> np.ndarray:
+        """Fusion + softmax (``fusion``: another session of the same graph): probabilities (7,)."""
         face_emb, face_mask = pad_faces(face_embeddings, self.manifest.fusion)
-        logits = self.fusion.logits(text.states, text.mask, face_emb, face_mask)
-        probs = softmax(logits)[0]
+        return softmax((fusion or self.fusion).logits(text.states, text.mask, face_emb, face_mask))[0]
+
+    def answer(self, text: TextStates, face_embeddings: np.ndarray,
+               probabilities: Optional[np.ndarray] = None) -> Answer:
+        """Fusion + softmax (``probabilities``: already computed for exactly these inputs), then
+        the expression for the most probable emotion."""
+        t = time.perf_counter()
+        probs = self.fuse(text, face_embeddings) if probabilities is None else probabilities
         t1 = time.perf_counter()
         emotion = LABELS[int(np.argmax(probs))]
         expression = self.policy.choose(emotion)

@@ -1,9 +1,12 @@
 """The vision worker thread: new frames through the speculation as they arrive, yielding to turns.
 
 It owns the pause protocol. A turn (or a neutral-face registration) enters ``paused()``: the
-worker is told to stop at once and finishes at most the frame in flight; ``pause.wait()`` takes
-the vision lock (returning the ms waited) for the stages that touch the frame store; leaving the
-block lets the worker go on. Under load (more than ``stride_backlog`` frames waiting) the worker
+worker yields at once: between frames it stops, and inside a frame it parks at the detector's and
+the encoder's next ``checkpoint`` (between P-Net scales, before R-Net and O-Net, between encoder
+batches), keeping the vision lock and the frame's state, so the turn's graphs get both cores.
+``pause.wait()`` lets a parked frame finish (nothing of it is lost or redone), then takes the
+vision lock (returning the ms waited) for the stages that touch the frame store; leaving the block
+lets the worker go on. Under load (more than ``stride_backlog`` frames waiting) the worker
 strides: stride = backlog // stride_backlog + 1, the next stride - 1 frames are marked strided
 (counted, never used) and the one after them is processed.
 """
@@ -44,14 +47,16 @@ class WorkerOptions:
 class Pause:
     """A turn's hold on the worker (see the module docstring); ``wait`` takes the vision lock once."""
 
-    def __init__(self, lock: threading.Lock) -> None:
+    def __init__(self, lock: threading.Lock, cores_free: threading.Event) -> None:
         self._lock = lock
+        self._cores_free = cores_free
         self.held = False
 
     def wait(self) -> float:
-        """Take the vision lock (the worker has finished its frame); returns the ms waited."""
+        """Let a parked frame finish, then take the vision lock; returns the ms waited."""
         t0 = time.perf_counter()
         if not self.held:
+            self._cores_free.set()  # a frame parked at a checkpoint goes on to its end
             self._lock.acquire()
             self.held = True
         return (time.perf_counter() - t0) * 1e3
@@ -71,11 +76,34 @@ class VisionWorker:
         self._lock = threading.Lock()  # held by whoever uses the store / speculation / detector
         self._no_turn = threading.Event()  # cleared while a turn (or registration) needs the cores
         self._no_turn.set()
+        self._cores_free = threading.Event()  # cleared while a turn's graphs run: checkpoints park
+        self._cores_free.set()
+        self._ident: Optional[int] = None  # the worker thread's id: only it parks at checkpoints
+        self.parks = 0  # frames parked mid-way for a turn (read without the lock: a plain int)
+        self.parked = False  # the worker is parked at a checkpoint now
         self._stream_reset = threading.Event()  # a turn ended: restart the speculation
         self._stop = threading.Event()
         self._next = 0  # next ring index to process
         self._thread: Optional[threading.Thread] = None
         self._listeners: list[VisionListener] = []  # replaced, never mutated: read without the lock
+        store.detector.checkpoint = self.checkpoint
+        if store.encoder is not None:
+            store.encoder.checkpoint = self.checkpoint
+
+    def checkpoint(self) -> None:
+        """(The detector's and encoder's checkpoint.) On the worker thread, while a turn holds the
+        cores: park here, keeping the vision lock and the frame's state, until ``pause.wait()``
+        or the end of the turn. Other threads (a turn's own tail) pass straight through."""
+        if self._cores_free.is_set() or threading.get_ident() != self._ident:
+            return
+        self.parks += 1
+        self.parked = True
+        try:
+            while not self._cores_free.wait(0.1):
+                if self._stop.is_set():
+                    return
+        finally:
+            self.parked = False
 
     def add_listener(self, listener: VisionListener) -> None:
         """Call ``listener`` with a FrameVision after each frame the worker processes."""
@@ -98,12 +126,14 @@ class VisionWorker:
     # --- the pause protocol ---------------------------------------------------------------
     @contextlib.contextmanager
     def paused(self) -> Iterator[Pause]:
-        """Hold the worker for the block: it stops at its next check; ``wait()`` takes the lock."""
+        """Hold the worker for the block: it stops or parks at its next check; ``wait()`` takes the lock."""
         self._no_turn.clear()
-        pause = Pause(self._lock)
+        self._cores_free.clear()
+        pause = Pause(self._lock, self._cores_free)
         try:
             yield pause
         finally:
+            self._cores_free.set()
             if pause.held:
                 self._lock.release()
             self._no_turn.set()
@@ -147,6 +177,7 @@ class VisionWorker:
 
     def _loop(self) -> None:
         """Process new frames one at a time, re-reading the backlog after each so the stride adapts."""
+        self._ident = threading.get_ident()
         while not self._stop.is_set():
             if not self._no_turn.is_set():
                 self._no_turn.wait(0.1)
