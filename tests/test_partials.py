@@ -1,0 +1,148 @@
+"""Speculative turns on interim transcripts (Engine.on_partial): a turn whose final prompt equals
+the last encoded partial's reuses it and answers exactly as the cold path; a wrong partial, or a
+context that changed since, gives exactly the cold answer; counters and the note say what happened.
+Real engines: the default bundle (real MiniLM, MTCNN, face encoder) and the stub bundle."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from ugotme.runtime.engine import Engine, EngineOptions
+from ugotme.runtime.errors import TurnError
+from ugotme.runtime.notes import NoteCode
+from vision_scenes import speaker_scene
+
+FPS = 25.0
+FINAL = "I can't believe it, that's amazing!"
+
+
+def _codes(result) -> list[NoteCode]:
+    return [n.code for n in result.notes]
+
+
+@pytest.fixture(scope="module")
+def scene_jpegs() -> list[bytes]:
+    img, _ = speaker_scene()
+    small = cv2.cvtColor(cv2.resize(img, (640, 360), interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2BGR)
+    out = []
+    for i in range(5):
+        ok, buf = cv2.imencode(".jpg", np.roll(small, 3 * i, axis=1))
+        assert ok
+        out.append(buf.tobytes())
+    return out
+
+
+def _dialogue(bundle, partials: list[list[str]], finals: list[str], frames: list[bytes], **kw):
+    """Turns ``finals`` (each after its ``partials``), frames streamed before each; results + stats."""
+    with Engine.from_bundle(bundle, EngineOptions(seed=0, focus_every=0, vision_stride="off", **kw)) as eng:
+        out = []
+        t = 0.0
+        for k, (parts, final) in enumerate(zip(partials, finals)):
+            start = t
+            for i, data in enumerate(frames):
+                eng.push_frame(data, t, k * 100 + i)
+                t += 1 / FPS
+            for text in parts:
+                eng.on_partial(text)
+                assert eng.wait_idle(60)
+            out.append(eng.on_turn(final, start, t))
+            t += 0.1
+        return out, eng.stats()
+
+
+@pytest.mark.parametrize("use_faces", ["always", "auto"])
+def test_matching_partial_is_reused_and_answers_as_the_cold_path(default_bundle, scene_jpegs, use_faces):
+    finals = [FINAL, "What do we do now?"]
+    partials = [["I can't", "I can't believe it, that's", FINAL], ["What do", "What do we do now?"]]
+    cold, cs = _dialogue(default_bundle, [[], []], finals, scene_jpegs, use_faces=use_faces)
+    hot, hs = _dialogue(default_bundle, partials, finals, scene_jpegs, use_faces=use_faces)
+    for c, h in zip(cold, hot):
+        assert NoteCode.SPECULATIVE_TEXT in _codes(h) and NoteCode.SPECULATIVE_TEXT not in _codes(c)
+        assert h.face_frames == c.face_frames and h.emotion == c.emotion
+        for lab, p in c.probabilities.items():
+            assert h.probabilities[lab] == pytest.approx(p, abs=1e-5)
+    assert (hs.partials_received, hs.partials_hit, hs.partials_missed) == (5, 2, 0)
+    assert hs.partials_encoded == 5  # each waited for: none superseded
+    assert (cs.partials_received, cs.partials_hit, cs.partials_missed) == (0, 0, 0)
+
+
+def test_wrong_partial_or_changed_context_gives_exactly_the_cold_answer(default_bundle, scene_jpegs):
+    finals = [FINAL, "What do we do now?"]
+    cold, _ = _dialogue(default_bundle, [[], []], finals, scene_jpegs, use_faces="always")
+    wrong, ws = _dialogue(default_bundle, [["I can't believe it"], ["What do we do"]], finals, scene_jpegs,
+                          use_faces="always")
+    for c, w in zip(cold, wrong):
+        assert NoteCode.SPECULATIVE_TEXT not in _codes(w)
+        assert w.probabilities == c.probabilities  # the cold path ran: bit for bit the same
+    assert (ws.partials_hit, ws.partials_missed, ws.partials_encoded) == (0, 2, 2)
+
+    # the same text, but a robot turn changed the context after the partial was encoded
+    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as eng:
+        eng.on_partial(FINAL)
+        assert eng.wait_idle(60)
+        eng.on_turn("Really?", None, 0.5, duration=0.0, from_robot=True)
+        r = eng.on_turn(FINAL, None, 1.0, duration=0.0)
+        s = eng.stats()
+    assert NoteCode.SPECULATIVE_TEXT not in _codes(r) and (s.partials_hit, s.partials_missed) == (0, 1)
+
+
+def test_newest_partial_wins_and_a_mismatching_run_is_cancelled(default_bundle):
+    """A run in flight for another prompt is cancelled at turn end (its session stops), partials
+    queued behind it are superseded, and the turn is answered cold."""
+    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as want_eng:
+        want = want_eng.on_turn(FINAL, None, 1.0, duration=0.0)
+    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as eng:
+        spec = eng._speculator
+        started, cancelled = threading.Event(), threading.Event()
+        real = eng._speculation_sessions
+
+        class Blocking:  # a text encoder whose run lasts until it is terminated
+            def encode(self, ids, mask, run_options=None):
+                started.set()
+                until = time.monotonic() + 30
+                while not run_options.terminate and time.monotonic() < until:
+                    time.sleep(0.001)
+                cancelled.set()
+                raise RuntimeError("terminated")
+
+        def sessions():
+            made = real()
+            return type(made)(Blocking(), made.fusion)
+
+        spec._make_sessions = sessions
+        eng.on_partial("I can't")
+        assert started.wait(60)
+        eng.on_partial("I can't believe")  # waits behind the run in flight
+        eng.on_partial("I can't believe it")  # supersedes the one waiting
+        r = eng.on_turn(FINAL, None, 1.0, duration=0.0)
+        s = eng.stats()
+    assert cancelled.is_set()
+    assert NoteCode.SPECULATIVE_TEXT not in _codes(r) and r.probabilities == want.probabilities
+    assert (s.partials_received, s.partials_cancelled, s.partials_superseded) == (3, 1, 2)
+    assert (s.partials_hit, s.partials_missed, s.partials_encoded) == (0, 1, 0)
+
+
+def test_bad_partials_are_refused_and_off_means_off(stub_bundle):
+    with Engine.from_bundle(stub_bundle, EngineOptions(seed=0)) as eng:
+        with pytest.raises(TurnError):
+            eng.on_partial("")
+        with pytest.raises(TurnError):
+            eng.on_partial("bad\x00text")
+        assert eng.stats().partials_received == 0
+    with Engine.from_bundle(stub_bundle, EngineOptions(seed=0, speculate=False)) as eng:
+        eng.on_partial("hello")
+        r = eng.on_turn("hello", None, 1.0, duration=0.0)
+        assert NoteCode.SPECULATIVE_TEXT not in _codes(r) and eng.stats().partials_received == 0
+
+
+@pytest.fixture(scope="module")
+def stub_bundle(tmp_path_factory):
+    pytest.importorskip("onnx")
+    from stubs.make_stub_bundle import make_stub_bundle
+
+    return make_stub_bundle(tmp_path_factory.mktemp("stub"))

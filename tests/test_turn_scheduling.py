@@ -1,0 +1,133 @@
+"""Turn end owns the cores: the vision worker parks mid-frame at the detector's and encoder's
+checkpoints while a turn runs its graphs, finishes the parked frame afterwards (never lost, never
+redone), and the turn's answer equals the no-worker path's. Real MTCNN and face-encoder graphs
+(the default bundle) on scenes composed from the astronaut photo."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from ugotme.runtime.bundle import open_bundle
+from ugotme.runtime.engine import Engine, EngineOptions
+from ugotme.runtime.face_encoder import FaceEncoder
+from ugotme.runtime.manifest import ROLE_FACE
+from ugotme.runtime.mtcnn import FaceDetector, pyramid_scales
+from vision_scenes import speaker_scene
+
+FPS = 25.0
+
+
+def _jpeg(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert ok
+    return buf.tobytes()
+
+
+@pytest.fixture(scope="module")
+def scene_jpegs() -> list[bytes]:
+    img, _ = speaker_scene()
+    small = cv2.resize(img, (640, 360), interpolation=cv2.INTER_AREA)
+    return [_jpeg(np.roll(small, 3 * i, axis=1)) for i in range(6)]
+
+
+def test_detector_and_encoder_call_their_checkpoint_between_stages(default_bundle):
+    bundle = open_bundle(default_bundle)
+    det = FaceDetector.from_bundle(bundle)
+    calls: list[int] = []
+    det.checkpoint = lambda: calls.append(1)
+    img, _ = speaker_scene()
+    small = cv2.resize(img, (640, 360), interpolation=cv2.INTER_AREA)
+    faces = det.detect(small[:, :, ::-1], "BGR")
+    assert faces  # the astronaut is found, so R-Net and O-Net ran
+    levels = len(pyramid_scales(360, 640, bundle.manifest.detector))
+    assert len(calls) == levels + 2  # each P-Net scale, before R-Net, before O-Net
+    enc = FaceEncoder(bundle.sessions[ROLE_FACE], bundle.manifest.graphs[ROLE_FACE], max_batch=4)
+    enc_calls: list[int] = []
+    enc.checkpoint = lambda: enc_calls.append(1)
+    out = enc.encode(np.zeros((9, *enc.face_shape), np.float32))
+    assert out.shape == (9, enc.dim) and len(enc_calls) == 3  # batches of 4, 4, 1
+
+
+def _opts(**kw) -> EngineOptions:
+    return EngineOptions(seed=0, use_faces="always", focus_every=0, vision_stride="off", **kw)
+
+
+def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle, scene_jpegs):
+    """The worker is held inside a frame's cascade when the turn arrives: it parks there (the
+    text encoder runs while it is parked), the frame is finished after the text encoder, every
+    frame is decoded exactly once, and the answer equals the no-worker path's."""
+    with Engine.from_bundle(default_bundle, _opts(worker=False)) as cold:
+        for i, data in enumerate(scene_jpegs):
+            cold.push_frame(data, i / FPS, i)
+        want = cold.on_turn("I can't believe it, that's amazing!", 0.0, 1.0)
+
+    with Engine.from_bundle(default_bundle, _opts()) as eng:
+        worker = eng._worker
+        real = worker.checkpoint
+        in_frame, go = threading.Event(), threading.Event()
+
+        def held_checkpoint() -> None:  # the first checkpoint of the first frame waits for the test
+            if not in_frame.is_set():
+                in_frame.set()
+                assert go.wait(30)
+            real()
+
+        eng._store.detector.checkpoint = held_checkpoint
+        parked_while_encoding: list[bool] = []
+        text = eng._turns.text
+        real_encode = text.encode
+
+        def encode(ids, mask, *rest):
+            until = time.monotonic() + 30  # the held frame reaches its checkpoint once released
+            while not worker.parked and time.monotonic() < until:
+                time.sleep(0.001)
+            parked_while_encoding.append(worker.parked)
+            return real_encode(ids, mask, *rest)
+
+        text.encode = encode  # type: ignore[method-assign]
+        for i, data in enumerate(scene_jpegs):
+            eng.push_frame(data, i / FPS, i)
+        assert in_frame.wait(30)
+        result: list = []
+        turn = threading.Thread(target=lambda: result.append(
+            eng.on_turn("I can't believe it, that's amazing!", 0.0, 1.0)))
+        turn.start()
+        deadline = time.monotonic() + 30
+        while worker._cores_free.is_set() and time.monotonic() < deadline:
+            time.sleep(0.001)  # until the turn holds the cores
+        go.set()  # the held frame goes on to its checkpoint, where it parks
+        turn.join(60)
+        assert not turn.is_alive() and result
+        got = result[0]
+        assert parked_while_encoding == [True]
+        assert eng.wait_idle(60)
+        s = eng.stats()
+    assert s.frames_parked >= 1
+    assert s.frames_decoded == len(scene_jpegs)  # the parked frame was finished, none redone or lost
+    assert s.frames_dropped == 0 and s.decode_errors == 0
+    assert got.face_frames == want.face_frames == len(scene_jpegs)
+    for lab, p in want.probabilities.items():
+        assert got.probabilities[lab] == pytest.approx(p, abs=1e-5)
+
+
+def test_turns_while_streaming_keep_every_frame(default_bundle, scene_jpegs):
+    """Frames pushed while turns come: each frame is processed once (worker or tail), whatever
+    frame a turn interrupted."""
+    with Engine.from_bundle(default_bundle, _opts()) as eng:
+        t = 0.0
+        for turn in range(3):
+            start = t
+            for i in range(8):
+                eng.push_frame(scene_jpegs[i % len(scene_jpegs)], t, turn * 10 + i)
+                t += 1 / FPS
+                time.sleep(0.005)
+            r = eng.on_turn(f"turn number {turn}", start, t)
+            assert r.frames_in_window == 8 and r.face_frames == 8
+        assert eng.wait_idle(60)
+        s = eng.stats()
+    assert s.frames_decoded == 24 and s.frames_strided == 0 and s.frames_dropped == 0
