@@ -63,7 +63,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="JPEG quality 1-100: lower is smaller and faster but blurs faces")
     p.add_argument("--width", type=int, help="requested camera/scene width")
     p.add_argument("--height", type=int, help="requested camera/scene height")
-    p.add_argument("--turns", default="-", help="turn script (JSON lines, see robot_client/script.py) or - for stdin")
+    p.add_argument("--turns", default="-", help="turn script (JSON lines, see robot_client/script.py) or - for stdin "
+                        "(a line per utterance; '/partial TEXT' passes an ASR interim transcript through)")
     p.add_argument("--curve-dir", type=Path, help="keys folder from `ugotme keys` (native protocol)")
     p.add_argument("--client-name", default="robot", help="this robot's key name in --curve-dir")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each answer")
@@ -86,6 +87,7 @@ def _options(args: argparse.Namespace) -> RobotOptions:
 def outcome_json(o: TurnOutcome) -> str:
     """One line describing a turn's outcome."""
     row: dict = {"at": o.turn.at, "text": o.turn.text, "robot": o.turn.robot, "reset": o.turn.reset,
+                 **({"partial": True} if o.turn.partial else {}),
                  "round_trip_ms": round(o.round_trip_ms, 2), "error": o.error}
     if isinstance(o.reply, P.TurnReply):
         row.update(emotion=o.reply.emotion, expression=o.reply.expression, used_faces=o.reply.used_faces,

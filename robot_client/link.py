@@ -135,7 +135,7 @@ class NativeLink:
             return reply
 
     def _expect(self, reply: P.Message, cls: type
-                ) -> "Union[P.Info, P.TurnReply, P.ResetDone, P.Stats, P.UtteranceStarted]":
+                ) -> "Union[P.Info, P.TurnReply, P.ResetDone, P.Stats, P.UtteranceStarted, P.PartialReceived]":
         if not isinstance(reply, cls):
             self.replies_corrupt += 1
             log.warning("corrupt reply: expected %s, got %s", cls.TYPE, reply.TYPE)
@@ -160,6 +160,13 @@ class NativeLink:
         """Tell the server a human utterance started at ``stamp`` (frame clock); answered at once."""
         msg = P.UtteranceStart(id=next(self._ids), stamp=stamp, speaker=speaker, person_id=person_id)
         return self._expect(self.request(msg, timeout_s), P.UtteranceStarted)
+
+    def turn_partial(self, text: str, stamp: float, speaker: Optional[str] = None,
+                     person_id: Optional[str] = None,
+                     timeout_s: Optional[float] = None) -> P.PartialReceived:
+        """Send an interim transcript (the utterance so far at ``stamp``); answered at once."""
+        msg = P.TurnPartial(id=next(self._ids), text=text, stamp=stamp, speaker=speaker, person_id=person_id)
+        return self._expect(self.request(msg, timeout_s), P.PartialReceived)
 
     def reset(self, timeout_s: Optional[float] = None) -> P.ResetDone:
         return self._expect(self.request(P.Reset(next(self._ids)), timeout_s), P.ResetDone)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Optional, Union
+from typing import Callable, Iterable, Iterator, Optional, Sequence, Union
 
 import numpy as np
 
@@ -80,15 +80,16 @@ class RobotClient:
         start = time.time()
         self.streamer.start()
         try:
-            for turn in turns:
-                began: Optional[float] = None
-                if self.utterance_hints and turn.human and isinstance(self.link, NativeLink):
-                    began = start + warmup_s + turn.start  # on the frames' clock (time.time())
-                    _sleep_until(began)
-                    if not self.hint(began):
-                        began = None
-                _sleep_until(start + warmup_s + turn.at)
-                outcome = self.play(turn, began=began)
+            began: dict[int, float] = {}  # id(turn) -> the stamp of its delivered utterance_start
+            hints = self.utterance_hints and isinstance(self.link, NativeLink)
+            for at, kind, turn in _schedule(turns, hints):
+                _sleep_until(start + warmup_s + at)
+                if kind == "hint":
+                    stamp = start + warmup_s + turn.start  # on the frames' clock (time.time())
+                    if self.hint(stamp):
+                        began[id(turn)] = stamp
+                    continue
+                outcome = self.play(turn, began=began.pop(id(turn), None))
                 report.outcomes.append(outcome)
                 if on_outcome is not None:
                     on_outcome(outcome)
@@ -124,7 +125,12 @@ class RobotClient:
         t0 = time.perf_counter()
         outcome = TurnOutcome(turn, 0.0)
         try:
-            if isinstance(self.link, NativeLink):
+            if turn.partial:
+                if isinstance(self.link, NativeLink):
+                    outcome.reply = self.link.turn_partial(turn.text, end, speaker=turn.speaker,
+                                                           timeout_s=self.timeout_s)
+                # the compat protocol has no partials: nothing to send
+            elif isinstance(self.link, NativeLink):
                 if turn.reset:
                     outcome.reply = self.link.reset(self.timeout_s)
                 else:
@@ -146,6 +152,29 @@ class RobotClient:
             emotion = outcome.reply.emotion if isinstance(outcome.reply, P.TurnReply) else None
             self.executor.execute(expression, emotion)
         return outcome
+
+
+def _schedule(turns: Iterable[ScriptTurn], hints: bool) -> Iterator[tuple[float, str, ScriptTurn]]:
+    """(seconds after streaming starts, "hint" | "play", turn) in time order. A human turn's hint
+    is due at its start, but never before the previous turn was played (the server's implicit
+    hint at that turn's end would replace it); a script read ahead (a Sequence) has its hints
+    placed before the partials that follow them, stdin (no look-ahead) right before each turn."""
+    if not hints or not isinstance(turns, Sequence):
+        for turn in turns:
+            if hints and turn.human:
+                yield turn.start, "hint", turn
+            yield turn.at, "play", turn
+        return
+    events: list[tuple[float, int, str, ScriptTurn]] = []
+    last_final = 0.0
+    for turn in sorted(turns, key=lambda t: t.at):
+        if turn.human:
+            events.append((max(turn.start, last_final), 0, "hint", turn))
+        events.append((turn.at, 1, "play", turn))
+        if not turn.partial:
+            last_final = turn.at
+    for at, _, kind, turn in sorted(events, key=lambda e: (e[0], e[1])):
+        yield at, kind, turn
 
 
 def _sleep_until(t: float) -> None:

@@ -6,11 +6,16 @@ Script lines (blank lines and lines starting with ``#`` are skipped)::
   {"at": 5.5, "text": "Congratulations!", "robot": true}
   {"at": 9.0, "reset": true}
   {"at": 10.0, "text": "Hello?", "direction_deg": -20}
+  {"at": 11.2, "text": "I got", "partial": true}
+  {"at": 11.8, "text": "I got the job!", "partial": true}
+  {"at": 12.0, "text": "I got the job!", "duration": 1.5}
 
 ``at``: seconds after streaming starts at which the turn ends (when ASR would deliver it);
 ``duration``: how long it was spoken (its frames are the last ``duration`` seconds before
 ``at``; default 2 s); ``robot``: the robot's own sentence (context only); ``reset``: start a new
-dialogue; ``direction_deg``: the sound direction the robot's microphones reported (turns the head).
+dialogue; ``direction_deg``: the sound direction the robot's microphones reported (turns the head);
+``partial``: an interim transcript of the utterance being spoken, delivered at ``at`` (sent as the
+native ``turn_partial``; the server may encode it speculatively; the final turn follows).
 Lines are decoded strictly (``ugotme.strict_json``: known keys, exact JSON types, ints accepted for
 numbers). A human turn's start (``at - duration``, :attr:`ScriptTurn.start`) is when the robot client sends
 the native ``utterance_start`` hint, as a VAD would (RobotClient ``utterance_hints``).
@@ -42,6 +47,7 @@ class ScriptTurn:
     robot: bool = False
     reset: bool = False
     direction_deg: Optional[float] = None
+    partial: bool = False
 
     @property
     def start(self) -> float:
@@ -50,7 +56,8 @@ class ScriptTurn:
 
     @property
     def human(self) -> bool:
-        return not self.robot and not self.reset
+        """A human turn (final: not a partial transcript)."""
+        return not self.robot and not self.reset and not self.partial
 
 
 def parse_line(line: str, where: str = "line") -> Optional[ScriptTurn]:
@@ -69,6 +76,8 @@ def parse_line(line: str, where: str = "line") -> Optional[ScriptTurn]:
         raise ScriptError(f"{where}: 'at' and 'duration' must be finite and >= 0")
     if not turn.reset and not turn.text.strip():
         raise ScriptError(f"{where}: a turn needs 'text' (or 'reset': true)")
+    if turn.partial and (turn.robot or turn.reset):
+        raise ScriptError(f"{where}: a partial transcript is a human's ('robot'/'reset' not allowed)")
     return turn
 
 
@@ -83,8 +92,9 @@ def load_script(path: Path) -> list[ScriptTurn]:
 
 
 def stdin_turns(stream: TextIO, clock_start: float, now: Callable[[], float]) -> Iterator[ScriptTurn]:
-    """Turns typed on ``stream``: a line is a human utterance ending now; ``/robot TEXT`` the
-    robot's sentence; ``/reset`` a new dialogue; ``/quit`` (or end of input) stops."""
+    """Turns typed on ``stream`` (or piped from an ASR): a line is a human utterance ending now;
+    ``/partial TEXT`` an interim transcript of it; ``/robot TEXT`` the robot's sentence; ``/reset``
+    a new dialogue; ``/quit`` (or end of input) stops."""
     for line in stream:
         line = line.strip()
         if not line:
@@ -94,6 +104,8 @@ def stdin_turns(stream: TextIO, clock_start: float, now: Callable[[], float]) ->
             return
         if line == "/reset":
             yield ScriptTurn(at=at, reset=True)
+        elif line.startswith("/partial "):
+            yield ScriptTurn(at=at, text=line[len("/partial "):], partial=True)
         elif line.startswith("/robot "):
             yield ScriptTurn(at=at, text=line[len("/robot "):], robot=True)
         else:

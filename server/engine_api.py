@@ -30,6 +30,11 @@ class EngineLike(Protocol):
         """A human utterance started at ``start`` (a hint; cheap, never blocks on inference).
         Called from the socket thread. Optional for engines: the server skips it when absent."""
 
+    def on_partial(self, text: str, speaker: Optional[str] = None) -> None:
+        """An interim transcript (speculation; returns at once). Called from the socket thread.
+        Optional for engines: the server only acknowledges the partial when absent. Raises
+        TurnError for invalid text."""
+
     def reset(self) -> None:
         """Start a new dialogue."""
 

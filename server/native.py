@@ -1,5 +1,5 @@
 """Message handling of the native protocol (docs/PROTOCOL.md): frames from the PULL socket, and
-describe / stats / utterance_start (answered at once) and turn / reset (queued, answered in
+describe / stats / utterance_start / turn_partial (answered at once) and turn / reset (queued, answered in
 order) from the ROUTER.
 
 Every request gets exactly one reply: a malformed one an ``error`` with its code, and an
@@ -102,6 +102,16 @@ class NativeHandler:
                     self._stats.error(P.ERR_BAD_FIELD)
                     return envelope + P.Error(P.ERR_BAD_FIELD, scrub(str(exc)), msg.id).to_frames()
             return envelope + P.UtteranceStarted(msg.id).to_frames()
+        if isinstance(msg, P.TurnPartial):
+            # at once, on this thread: the engine only hands it to its speculation thread
+            partial = getattr(self._engine, "on_partial", None)
+            if partial is not None:
+                try:
+                    partial(msg.text, speaker=msg.speaker)
+                except TurnError as exc:
+                    self._stats.error(P.ERR_BAD_FIELD)
+                    return envelope + P.Error(P.ERR_BAD_FIELD, scrub(str(exc)), msg.id).to_frames()
+            return envelope + P.PartialReceived(msg.id).to_frames()
         if isinstance(msg, P.Reset):
             fallback = P.Error(P.ERR_INTERNAL, "reset failed", msg.id).to_frames()
             self._worker.submit(envelope, lambda t0, m=msg: self._run_reset(m), fallback, received)

@@ -35,7 +35,7 @@ class FakeStats:
 
 @dataclass
 class Call:
-    kind: str  # "turn" | "reset" | "utterance_start" (speaker holds its person_id)
+    kind: str  # "turn" | "reset" | "utterance_start" (speaker holds its person_id) | "partial"
     text: str = ""
     start: Optional[float] = None
     end: Optional[float] = None
@@ -121,6 +121,12 @@ class FakeEngine:
             raise TurnError("utterance start is not a finite number")
         with self._lock:
             self.calls.append(Call("utterance_start", start=start, speaker=person_id))
+
+    def on_partial(self, text: str, speaker: Optional[str] = None) -> None:
+        if not text.strip():
+            raise TurnError("empty partial text")
+        with self._lock:
+            self.calls.append(Call("partial", text, speaker=speaker))
 
     def reset(self) -> None:
         with self._lock:

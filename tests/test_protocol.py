@@ -34,6 +34,9 @@ SAMPLES: list[P.Message] = [
     P.UtteranceStart(id=8, stamp=1717000003.2),
     P.UtteranceStart(id=9, stamp=4.5, speaker="Ann", person_id="ann-01"),
     P.UtteranceStarted(id=9),
+    P.TurnPartial(id=10, text="I got the", stamp=4.9),
+    P.TurnPartial(id=11, text="I got the job", stamp=5.2, speaker="Ann", person_id="ann-01"),
+    P.PartialReceived(id=11),
     P.Reset(id=5), P.ResetDone(id=5), P.StatsRequest(id=6),
     P.Stats(id=6, uptime_s=3.5, frames_received=10, frames_dropped=1, frames_decoded=9, decode_errors=1,
             turns_served=2, turns_failed=0, turns_queued=0, errors={"bad_json": 1},
@@ -71,6 +74,19 @@ def test_utterance_start_wire_bytes_are_as_documented() -> None:
     assert frames == [b'{"type":"utterance_start","v":1,"id":8,"stamp":1717000003.2}']
     assert P.UtteranceStarted(id=8).to_frames() == [b'{"type":"utterance_started","v":1,"id":8}']
     assert P.UtteranceStart.TYPE in P.REQUEST_TYPES
+
+
+def test_turn_partial_wire_bytes_are_as_documented() -> None:
+    frames = P.TurnPartial(id=10, text="I got the", stamp=4.9).to_frames()
+    assert frames == [b'{"type":"turn_partial","v":1,"id":10,"text":"I got the","stamp":4.9}']
+    assert P.PartialReceived(id=10).to_frames() == [b'{"type":"partial_received","v":1,"id":10}']
+    assert P.TurnPartial.TYPE in P.REQUEST_TYPES and P.PartialReceived.TYPE not in P.REQUEST_TYPES
+    with pytest.raises(P.MessageError) as err:
+        P.decode([b'{"type":"turn_partial","v":1,"id":3,"text":"x"}'])
+    assert err.value.code == P.ERR_BAD_FIELD and err.value.request_id == 3  # stamp is required
+    with pytest.raises(P.MessageError) as err:
+        P.TurnPartial(id=4, text="a" * (P.MAX_TEXT_CHARS + 1), stamp=1.0).validate()
+    assert err.value.code == P.ERR_OVERSIZED
 
 
 def test_unknown_header_keys_are_ignored() -> None:

@@ -57,10 +57,12 @@ def test_script_errors_name_the_line(line: str, match: str) -> None:
 
 
 def test_stdin_turns() -> None:
-    stream = io.StringIO("hello there\n\n/robot Nice to meet you\n/reset\n/quit\nnever read\n")
+    stream = io.StringIO("/partial hello\nhello there\n\n/robot Nice to meet you\n/reset\n/quit\nnever read\n")
     turns = list(stdin_turns(stream, clock_start=100.0, now=lambda: 102.5))
-    assert [(t.text, t.robot, t.reset, t.at) for t in turns] == [
-        ("hello there", False, False, 2.5), ("Nice to meet you", True, False, 2.5), ("", False, True, 2.5)]
+    assert [(t.text, t.robot, t.reset, t.partial, t.at) for t in turns] == [
+        ("hello", False, False, True, 2.5), ("hello there", False, False, False, 2.5),
+        ("Nice to meet you", True, False, False, 2.5), ("", False, True, False, 2.5)]
+    assert [t.human for t in turns] == [False, True, False, False]
 
 
 # --- executors and the head hook --------------------------------------------------------------
@@ -221,6 +223,30 @@ def test_robot_client_plays_a_script_against_the_server() -> None:
     human = [c for c in engine.turn_calls() if not c.from_robot]
     assert len(hints) == 2 and hints == [c.start for c in human]
     assert all(c.end > c.start for c in human)
+
+
+def test_robot_client_sends_timed_partials_after_the_hint() -> None:
+    engine = FakeEngine()
+    with Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20)) as srv:
+        link = NativeLink(LinkOptions(frame_port=srv.frame_port, turn_port=srv.turn_port, timeout_s=5.0))
+        client = RobotClient(link, SceneSource(SceneOptions(width=320, height=180)), StreamOptions(fps=25))
+        report = client.run(load_lines([
+            '{"at": 0.9, "text": "I got the job!", "duration": 0.6}',
+            '{"at": 0.5, "text": "I got", "partial": true}',
+            '{"at": 0.8, "text": "I got the job!", "partial": true}',
+        ]))
+        link.close()
+    assert [o.error for o in report.outcomes] == [None] * 3
+    assert [type(o.reply) for o in report.outcomes] == [P.PartialReceived, P.PartialReceived, P.TurnReply]
+    kinds = [(c.kind, c.text) for c in engine.calls]
+    assert kinds == [("utterance_start", ""), ("partial", "I got"), ("partial", "I got the job!"),
+                     ("turn", "I got the job!")]
+    with pytest.raises(ScriptError, match="partial"):
+        parse_line('{"at": 1.0, "text": "hi", "partial": true, "robot": true}')
+
+
+def load_lines(lines: list[str]) -> list[ScriptTurn]:
+    return sorted((t for t in (parse_line(x) for x in lines) if t is not None), key=lambda t: t.at)
 
 
 def test_robot_cli_with_a_script(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -178,6 +178,25 @@ def test_utterance_start_is_answered_at_once_and_forwarded(server: Server, engin
         ctx.term()
 
 
+def test_turn_partial_is_answered_at_once_and_forwarded(server: Server, engine: FakeEngine) -> None:
+    """An interim transcript overtakes the turn in flight; an invalid one is a bad_field error."""
+    engine.turn_delay_s = 0.3
+    ctx = zmq.Context()
+    sock = _dealer(server, ctx)
+    try:
+        sock.send_multipart(P.Turn(id=1, text="long story", end=1.0, duration=1.0).to_frames())
+        sock.send_multipart(P.TurnPartial(id=2, text="next one", stamp=1.5, speaker="Ann").to_frames())
+        sock.send_multipart(P.TurnPartial(id=3, text="   ", stamp=1.6).to_frames())
+        replies = [_recv(sock) for _ in range(3)]
+        assert [(type(r), r.id) for r in replies] == [(P.PartialReceived, 2), (P.Error, 3), (P.TurnReply, 1)]
+        assert replies[1].code == P.ERR_BAD_FIELD
+        partials = [c for c in engine.calls if c.kind == "partial"]
+        assert [(c.text, c.speaker) for c in partials] == [("next one", "Ann")]
+    finally:
+        sock.close()
+        ctx.term()
+
+
 def test_frames_keep_flowing_during_inference(server: Server, engine: FakeEngine, jpeg: bytes) -> None:
     engine.turn_delay_s = 1.0
     ctx = zmq.Context()
@@ -476,6 +495,9 @@ def test_serves_the_real_engine_on_a_stub_bundle(tmp_path: Path, jpeg: bytes) ->
             robot = lk.turn("Hi, I am Ameca.", end=9.0, from_robot=True)
             assert robot.emotion is None
             assert lk.utterance_start(9.9).id > 0  # the speech-start hint reaches the engine
+            assert lk.turn_partial("I am so happy", 10.2).id > 0
+            assert lk.turn_partial("I am so happy to see you", 10.35).id > 0
+            assert wait_for(lambda: eng.stats().partials_encoded + eng.stats().partials_superseded == 2)
             reply = lk.turn("I am so happy to see you", end=10.4, start=9.9)
             assert reply.emotion in reply.probabilities and len(reply.probabilities) == 7
             assert abs(sum(reply.probabilities.values()) - 1.0) < 1e-4
@@ -485,6 +507,9 @@ def test_serves_the_real_engine_on_a_stub_bundle(tmp_path: Path, jpeg: bytes) ->
             stats = lk.stats()
             assert stats.frames_received == 6 and stats.engine["frames_received"] == 6
             assert stats.engine["utterance_hints"] == 1 and stats.engine["hints_used"] == 1
+            assert stats.engine["partials_received"] == 2
+            assert stats.engine["partials_hit"] + stats.engine["partials_missed"] == 1
+            assert ("speculative_text" in (reply.note_codes or [])) == (stats.engine["partials_hit"] == 1)
         finally:
             lk.close()
             srv.stop()

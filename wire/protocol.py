@@ -266,6 +266,33 @@ class UtteranceStarted(Message):
 
 
 @dataclass
+class TurnPartial(Message):
+    """An interim transcript of the utterance being spoken (streaming ASR): ``text`` so far at
+    ``stamp`` (frame clock). Optional for robots; answered at once with PartialReceived (never
+    queued behind turns). The server may encode it speculatively; the ``turn`` that ends the
+    utterance is answered the same with or without partials."""
+
+    TYPE: ClassVar[str] = "turn_partial"
+    id: int
+    text: str
+    stamp: float
+    speaker: Optional[str] = None
+    person_id: Optional[str] = None
+
+    def validate(self) -> None:
+        _check_id(self)
+        if len(self.text) > MAX_TEXT_CHARS:
+            raise MessageError(ERR_OVERSIZED, f"text of {len(self.text)} chars > {MAX_TEXT_CHARS}",
+                               self.id)
+
+
+@dataclass
+class PartialReceived(Message):
+    TYPE: ClassVar[str] = "partial_received"
+    id: int = 0
+
+
+@dataclass
 class Reset(Message):
     """Start a new dialogue (clears the context); answered with ResetDone, in turn order."""
 
@@ -326,9 +353,10 @@ class Error(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.TYPE: cls for cls in (Frame, Describe, Info, Turn, TurnReply, Reset, ResetDone,
-                              StatsRequest, Stats, Error, UtteranceStart, UtteranceStarted)}
+                              StatsRequest, Stats, Error, UtteranceStart, UtteranceStarted, TurnPartial,
+                              PartialReceived)}
 REQUEST_TYPES: tuple[str, ...] = (Describe.TYPE, Turn.TYPE, Reset.TYPE, StatsRequest.TYPE,
-                                  UtteranceStart.TYPE)
+                                  UtteranceStart.TYPE, TurnPartial.TYPE)
 
 
 # --- decoding ---------------------------------------------------------------------------------
@@ -481,6 +509,7 @@ __all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE_BYTES", "MAX_HEADER_BYTES", "MAX_TEX
            "INT_MAX", "ZMQ_MAXMSGSIZE", "ZMQ_MAXMSGSIZE_FACTOR", "ERROR_CODES", "ErrorCode", "ERR_BAD_PARTS",
            "ERR_OVERSIZED", "ERR_BAD_ENCODING", "ERR_BAD_JSON", "ERR_BAD_VERSION", "ERR_UNKNOWN_TYPE",
            "ERR_BAD_FIELD", "ERR_BAD_FRAME", "ERR_BAD_TURN", "ERR_INTERNAL", "MessageError", "Message", "Frame",
-           "Describe", "Info", "Turn", "TurnReply", "UtteranceStart", "UtteranceStarted", "Reset", "ResetDone",
+           "Describe", "Info", "Turn", "TurnReply", "UtteranceStart", "UtteranceStarted", "TurnPartial",
+           "PartialReceived", "Reset", "ResetDone",
            "StatsRequest", "Stats", "Error", "MESSAGE_TYPES", "REQUEST_TYPES", "decode", "parse_header",
            "split_envelope"]
