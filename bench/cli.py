@@ -2,7 +2,7 @@
 by side with the same weights in PyTorch eager mode (the paper's way), in one run.
 
     ugotme bench --bundle DIR [--bundle DIR2 ...] [--quick] [--json FILE] [--plot FILE.png]
-                 [--soak MINUTES] [--baseline/--no-baseline]
+                 [--soak MINUTES] [--baseline/--no-baseline] [--partial-match RATE]
 
 Prints a Markdown table, writes the JSON report (machine, versions, thread settings, every row's
 median/p95/p99/min/max/runs and samples, targets) and a PNG of the latency distributions. Targets
@@ -48,6 +48,8 @@ class BenchOptions:
     baseline_turns: Optional[int] = None
     exact_view: bool = False
     use_faces: str = "always"
+    partial_match: Optional[float] = None
+    quiet_turns: Optional[int] = None
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -58,6 +60,10 @@ class BenchOptions:
             raise ValueError(f"unknown parts {unknown}; known: {PARTS}")
         if self.threads < 1 or self.soak_minutes < 0 or self.turn_seconds <= 0:
             raise ValueError("threads must be >= 1, soak >= 0, turn seconds > 0")
+        if self.partial_match is not None and not 0.0 <= self.partial_match <= 1.0:
+            raise ValueError(f"partial match rate must be in [0, 1], got {self.partial_match}")
+        if self.quiet_turns is not None and self.quiet_turns < 0:
+            raise ValueError(f"quiet turns must be >= 0, got {self.quiet_turns}")
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -94,6 +100,13 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="the server's EngineOptions.use_faces (default always: the whole face path runs and "
                         "feeds the fusion even with an untrained face encoder, so the latency is the full "
                         "path's; auto answers untrained bundles from text alone)")
+    p.add_argument("--partial-match", type=float, default=None, metavar="RATE",
+                   help="after the cold turns, as many turns again preceded by interim transcripts "
+                        "(turn_partial) whose last one equals the final text with this probability (e.g. 0.8; "
+                        "otherwise it lacks the last word): rows for matched and differing turns. Default: off")
+    p.add_argument("--quiet-turns", type=int, default=None,
+                   help="timed turns before any frame is streamed (the turn path with the vision worker idle; "
+                        "default 3, quick 2; 0: skip)")
     p.add_argument("--meld-dir", type=Path, default=None,
                    help="MELD csv folder for real dialogue text (default $UGOTME_MELD_DIR or ../shared/data/meld)")
     p.add_argument("--server-log", type=Path, default=None, help="append the server process's log here")
@@ -111,7 +124,8 @@ def _run_cli(args: argparse.Namespace) -> int:
                             turn_seconds=args.turn_seconds, precision=args.precision,
                             meld_dir=args.meld_dir, server_log=args.server_log,
                             baseline_turns=args.baseline_turns, exact_view=args.exact_view,
-                            use_faces=args.use_faces,
+                            use_faces=args.use_faces, partial_match=args.partial_match,
+                            quiet_turns=args.quiet_turns,
                             extra_meta={"argv": list(sys.argv)})
     except ValueError as exc:
         log.error("%s", exc)
@@ -149,7 +163,8 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
         turns=opts.turns if opts.turns is not None else (3 if opts.quick else 20),
         warmup_turns=1 if opts.quick else 2, idle_seconds=2.0 if opts.quick else 8.0,
         turn_seconds=opts.turn_seconds, soak_minutes=opts.soak_minutes, precision=opts.precision,
-        use_faces=opts.use_faces, distinct_frames=10 if opts.quick else 50)
+        use_faces=opts.use_faces, distinct_frames=10 if opts.quick else 50, partial_match=opts.partial_match,
+        quiet_turns=opts.quiet_turns if opts.quiet_turns is not None else (2 if opts.quick else 3))
     # No warm-up turn: the torch stage rows ran the same models just before; each turn is ~30 s.
     baseline_runs = opts.baseline_turns or (1 if opts.quick else 2)
     baseline_plan = TimingPlan(warmup=0, runs=baseline_runs, min_runs=baseline_runs, max_seconds=0.0)
@@ -164,7 +179,8 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
                                   for k, v in dataclasses.asdict(EngineOptions()).items()},
         "stream": {"fps": stream_opts.fps, "size": f"{stream_opts.width}x{stream_opts.height}",
                    "turn_seconds": stream_opts.turn_seconds, "turns": stream_opts.turns,
-                   "precision": stream_opts.precision, "use_faces": stream_opts.use_faces},
+                   "precision": stream_opts.precision, "use_faces": stream_opts.use_faces,
+                   "partial_match": stream_opts.partial_match, "quiet_turns": stream_opts.quiet_turns},
         "bundles": {}, "load_average_start": list(load_average())}
     rows = []
     for bundle in opts.bundles:

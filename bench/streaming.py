@@ -8,9 +8,14 @@ streaming thread sends pre-encoded scene frames on the PUSH socket; the main thr
 (real dialogue text, each turn's window = the last ``turn_seconds`` of frames) on the DEALER
 socket and waits for each reply.
 
-Phases: ``idle_seconds`` of streaming alone (can the vision worker keep up with 25 FPS, and at
-what CPU share?), ``warmup_turns`` untimed turns, ``turns`` timed turns, then optionally a soak
-(``soak_minutes``) with RSS sampled every ``rss_every_s``.
+Phases: ``quiet_turns`` turns before any frame is streamed (the turn path with the vision worker
+idle), ``idle_seconds`` of streaming alone (can the vision worker keep up with 25 FPS, and at what
+CPU share?), ``warmup_turns`` untimed turns, ``turns`` timed cold turns (no partial transcripts),
+then with ``partial_match`` set as many turns again preceded by timed ``turn_partial`` messages
+(the last one equals the final text with that probability, else it lacks the last word), then
+optionally a soak (``soak_minutes``) with RSS sampled every ``rss_every_s``. CPU is reported per
+named server thread (the names and native ids the server process reports at start; task times
+via psutil) and for the rest (onnxruntime's pool threads).
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import random
 import selectors
 import subprocess
 import sys
@@ -61,6 +67,10 @@ class StreamOptions:
     use_faces: str = "always"  # EngineOptions.use_faces of the server: the face path runs even untrained
     start_timeout_s: float = 600.0
     turn_timeout_s: float = 60.0
+    quiet_turns: int = 3  # timed turns before streaming starts (worker idle); 0: skip
+    partial_match: Optional[float] = None  # with partials: probability that the last one is the final text
+    partial_offsets_s: tuple[float, ...] = (1.2, 0.7, 0.25)  # partials sent this long before each turn end
+    seed: int = 0
 
 
 class ServerProcess:
@@ -196,11 +206,17 @@ def _cpu_snap(proc: Any, link: Any) -> _CpuSnap:
 def _shares(a: _CpuSnap, b: _CpuSnap, tids: dict[str, int]) -> dict[str, float]:
     wall = max(b.wall - a.wall, 1e-9)
     out = {"server_process_cores": (b.process - a.process) / wall, "wall_s": wall}
-    for name, tid in tids.items():
-        if tid in a.threads and tid in b.threads:
-            out[f"thread {name} cores"] = (b.threads[tid] - a.threads[tid]) / wall
+    named = 0.0
+    for name, tid in sorted(tids.items()):
+        if tid in b.threads:
+            cores = (b.threads[tid] - a.threads.get(tid, 0.0)) / wall
+            out[f"thread {name} cores"] = cores
+            named += cores
+    out["other threads cores"] = out["server_process_cores"] - named  # onnxruntime pools, zmq I/O
     for key in ("frames_received", "frames_decoded", "frames_strided", "frames_dropped", "frames_tail",
-                "decode_errors", "faces_found", "faces_reused", "faces_encoded_tail"):
+                "decode_errors", "faces_found", "faces_reused", "faces_encoded_tail", "frames_parked",
+                "partials_received", "partials_encoded", "partials_hit", "partials_missed",
+                "partials_superseded", "partials_cancelled"):
         if key in b.engine:
             out[key] = float(b.engine.get(key, 0) - a.engine.get(key, 0))
     out["decoded_fps"] = out.get("frames_decoded", 0.0) / wall
@@ -227,7 +243,7 @@ def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOpti
         raw["server_start_s"] = time.monotonic() - t_start
         raw["rss_after_start_mb"] = rss_mb(server.pid)
         proc = psutil.Process(server.pid)
-        tids = {k: v for k, v in server.threads.items() if k in ("ugotme-vision", "ugotme-frames")}
+        tids = {k: v for k, v in server.threads.items() if k.startswith("ugotme-")}
         link = NativeLink(LinkOptions(frame_port=int(server.info["frame_port"]),
                                       turn_port=int(server.info["turn_port"]),
                                       timeout_s=options.turn_timeout_s))
@@ -235,6 +251,10 @@ def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOpti
         try:
             info = link.describe(timeout_s=30)
             raw["server_bundle_version"] = info.bundle_version
+            turns = _TurnDriver(link, text, options)
+            if options.quiet_turns > 0:  # the turn path alone: no frames yet, the worker idle
+                turns.run(1, record=False)
+                turns.run(options.quiet_turns, record=True, server=server, kind="quiet")
             streamer.start()
             time.sleep(min(2.0, options.idle_seconds))  # let the worker reach steady state
             a = _cpu_snap(proc, link)
@@ -242,12 +262,17 @@ def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOpti
             b = _cpu_snap(proc, link)
             raw["idle_streaming"] = _shares(a, b, tids)
 
-            turns = _TurnDriver(link, text, options)
             turns.run(options.warmup_turns, record=False)
             a = _cpu_snap(proc, link)
             turns.run(options.turns, record=True, server=server)
             b = _cpu_snap(proc, link)
             raw["streaming_with_turns"] = _shares(a, b, tids)
+            if options.partial_match is not None:
+                turns.run(1, record=False, partials=True)  # makes the speculation sessions
+                a = _cpu_snap(proc, link)
+                turns.run(options.turns, record=True, server=server, partials=True)
+                b = _cpu_snap(proc, link)
+                raw["streaming_with_partial_turns"] = _shares(a, b, tids)
             raw["rss_after_turns_mb"] = rss_mb(server.pid)
             if options.soak_minutes > 0:
                 raw["soak"] = turns.soak(options.soak_minutes * 60.0, server, options.rss_every_s)
@@ -284,31 +309,57 @@ class _TurnDriver:
         self.dialogue = -1
         self.records: list[dict[str, Any]] = []
         self.last_end = time.time()
+        self._rng = random.Random(options.seed)
 
-    def _one(self, record: bool) -> float:
+    def _partials(self, utt: str) -> tuple[str, list[str]]:
+        """The turn's kind and its partial transcripts: growing prefixes whose last one is the
+        final text ("matched", with probability partial_match) or lacks its last word ("differed")."""
+        words = utt.split()
+        n = len(self.options.partial_offsets_s)
+        prefixes = [" ".join(words[:max(1, round(len(words) * (i + 1) / n))]) for i in range(n)]
+        if self._rng.random() < float(self.options.partial_match or 0.0):
+            return "matched", prefixes[:-1] + [utt]
+        last = " ".join(words[:-1]) if len(words) > 1 else utt + " uh"
+        return "differed", prefixes[:-1] + [last]
+
+    def _frames_done(self) -> float:
+        engine = self.link.stats().engine
+        return float(engine.get("frames_decoded", 0))
+
+    def _one(self, record: bool, kind: str = "cold", partials: bool = False) -> float:
         d, utt = self.script[self.pos % len(self.script)]
         self.pos += 1
         if d != self.dialogue:
             self.link.reset()
             self.dialogue = d
-        wait = self.last_end + self.options.turn_seconds - time.time()
-        if wait > 0:
-            time.sleep(wait)
+        end_at = self.last_end + self.options.turn_seconds
+        texts: list[str] = []
+        if partials:
+            kind, texts = self._partials(utt)
+        for offset, partial in zip(self.options.partial_offsets_s, texts):
+            _sleep_until(end_at - offset)
+            self.link.turn_partial(partial, time.time())
+        _sleep_until(end_at)
+        frames_before = self._frames_done() if record else 0.0
         end = time.time()
         t0 = time.perf_counter()
         reply = self.link.turn(utt, end=end, start=end - self.options.turn_seconds)
         rtt = (time.perf_counter() - t0) * 1e3
         self.last_end = end
         if record:
+            frames = self._frames_done() - frames_before
             self.records.append({"rtt_ms": rtt, "timings": dict(reply.timings), "face_frames": reply.face_frames,
                                  "frames_in_window": reply.frames_in_window,
                                  "frames_skipped": reply.frames_skipped, "used_faces": reply.used_faces,
-                                 "chars": len(utt)})
+                                 "chars": len(utt), "kind": kind, "partials": len(texts),
+                                 "speculative": "speculative_text" in (reply.note_codes or []),
+                                 "frames_during_turn": frames})
         return rtt
 
-    def run(self, n: int, record: bool, server: Optional[ServerProcess] = None) -> None:
+    def run(self, n: int, record: bool, server: Optional[ServerProcess] = None, kind: str = "cold",
+            partials: bool = False) -> None:
         for _ in range(n):
-            self._one(record)
+            self._one(record, kind, partials)
             if server is not None and not server.alive():
                 raise StreamError("the server process died")
 
@@ -329,29 +380,53 @@ class _TurnDriver:
                 "rss_growth_mb": samples[-1][1] - samples[0][1], "rtt_ms": rtts}
 
 
+def _sleep_until(t: float) -> None:
+    delay = t - time.time()
+    if delay > 0:
+        time.sleep(delay)
+
+
+_KIND_NAMES = {"cold": "", "matched": ", last partial matched", "differed": ", last partial differed"}
+
+
 def _rows(label: str, size: str, raw: dict[str, Any], options: StreamOptions) -> list[Row]:
     rows: list[Row] = []
-    recs = raw["turns"]
-    faces = [r["face_frames"] for r in recs]
-    windows = [r["frames_in_window"] for r in recs]
-    rows.append(latency_row(f"turn end -> command, streaming {size}@{options.fps:g}", "e2e",
-                            [r["rtt_ms"] for r in recs], label,
-                            f"client round trip over loopback, precision {options.precision}; faces/turn "
-                            f"{min(faces, default=0)}-{max(faces, default=0)} of {min(windows, default=0)}-"
-                            f"{max(windows, default=0)} frames in window"))
-    for key in TIMING_KEYS:
-        vals = [r["timings"][key] for r in recs if key in r["timings"]]
-        if vals and key != "total_ms":
-            rows.append(latency_row(f"  server part: {key[:-3]}", "e2e", vals, label, "from the reply's timings"))
-    for phase, name in (("idle_streaming", "streaming only"), ("streaming_with_turns", "streaming + turns")):
+    every = raw["turns"]
+    rows.extend(_turn_rows(label, size, [r for r in every if r["kind"] == "cold"], options, ""))
+    for kind in ("matched", "differed"):
+        recs = [r for r in every if r["kind"] == kind]
+        if recs:
+            hits = sum(r["speculative"] for r in recs)
+            rows.extend(_turn_rows(label, size, recs, options, _KIND_NAMES[kind],
+                                   f"; {hits} of {len(recs)} answered from a speculative encoding"))
+    quiet = [r for r in every if r["kind"] == "quiet"]
+    if quiet:
+        rows.append(latency_row("turn path, no frames streaming (worker idle): turn end -> command", "e2e",
+                                [r["rtt_ms"] for r in quiet], label, "before the stream starts: text-only turns"))
+        for key in ("text_encoder_ms", "fusion_ms"):
+            rows.append(latency_row(f"  worker idle, server part: {key[:-3]}", "e2e",
+                                    [r["timings"][key] for r in quiet if key in r["timings"]], label,
+                                    "from the reply's timings"))
+    during = [r for r in every if r["kind"] != "quiet"]
+    if during:
+        secs = sum(r["rtt_ms"] for r in during) / 1e3
+        rows.append(value_row("vision worker during turns: frames decoded per s", "stream",
+                              sum(r["frames_during_turn"] for r in during) / max(secs, 1e-9), "FPS", label,
+                              f"engine frames_decoded between each turn's send and its reply, {len(during)} turns "
+                              f"({secs:.1f} s)"))
+    for phase, name in (("idle_streaming", "streaming only"), ("streaming_with_turns", "streaming + turns"),
+                        ("streaming_with_partial_turns", "streaming + turns with partials")):
+        if phase not in raw:
+            continue
         s = raw[phase]
         rows.append(value_row(f"{name}: frames decoded per s", "stream", s["decoded_fps"], "FPS", label,
                               f"received {s['received_fps']:.1f}/s; strided {s.get('frames_strided', 0):.0f}, "
                               f"dropped {s.get('frames_dropped', 0):.0f}, at turn end {s.get('frames_tail', 0):.0f} "
                               f"over {s['wall_s']:.0f} s", **s))
+        threads = ", ".join(f"{k[len('thread '):-len(' cores')]} {v:.2f}" for k, v in s.items()
+                            if k.startswith("thread "))
         rows.append(value_row(f"{name}: server CPU", "stream", s["server_process_cores"], "cores", label,
-                              f"vision worker thread {s.get('thread ugotme-vision cores', float('nan')):.2f} cores, "
-                              f"frame receiver {s.get('thread ugotme-frames cores', float('nan')):.2f}"))
+                              f"per thread (cores): {threads}, other threads {s.get('other threads cores', 0):.2f}"))
     big = raw.get("largest_mappings") or [{}]
     top = (f"; largest mapping {big[0].get('size_mb', 0):.0f} MB {big[0].get('path') or 'anonymous'} with "
            f"{big[0].get('rss_mb', 0):.0f} MB resident" if big[0] else "")
@@ -364,4 +439,25 @@ def _rows(label: str, size: str, raw: dict[str, Any], options: StreamOptions) ->
                               soak["rss_growth_mb"], "MB", label,
                               f"{soak['turns']} turns while streaming; RSS {soak['rss_samples_mb'][0][1]:.0f} -> "
                               f"{soak['rss_samples_mb'][-1][1]:.0f} MB"))
+    return rows
+
+
+def _turn_rows(label: str, size: str, recs: list[dict[str, Any]], options: StreamOptions, suffix: str,
+               extra_note: str = "") -> list[Row]:
+    """The round-trip row of one kind of turn and its server parts."""
+    rows: list[Row] = []
+    if not recs:
+        return rows
+    faces = [r["face_frames"] for r in recs]
+    windows = [r["frames_in_window"] for r in recs]
+    rows.append(latency_row(f"turn end -> command, streaming {size}@{options.fps:g}{suffix}", "e2e",
+                            [r["rtt_ms"] for r in recs], label,
+                            f"client round trip over loopback, precision {options.precision}; faces/turn "
+                            f"{min(faces)}-{max(faces)} of {min(windows)}-{max(windows)} frames in window"
+                            f"{extra_note}"))
+    for key in TIMING_KEYS:
+        vals = [r["timings"][key] for r in recs if key in r["timings"]]
+        if vals and key != "total_ms":
+            rows.append(latency_row(f"  server part{suffix}: {key[:-3]}", "e2e", vals, label,
+                                    "from the reply's timings"))
     return rows

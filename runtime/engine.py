@@ -136,6 +136,8 @@ class Engine:
             self._warm_up(encoder, max_frames)
         if options.worker:
             self._worker.start()
+        if self._speculator is not None:
+            self._speculator.start()
         log.info("engine ready: %s, max_frames=%d, text_tokens=%d (%s), worker=%s", self.bundle_version,
                  max_frames, self._turns.text_tokens, m.fusion.padding, options.worker)
 

@@ -65,7 +65,7 @@ class Speculated:
 
 
 class TextSpeculator:
-    """The speculation thread, its sessions (made on the first partial) and its counters."""
+    """The speculation thread (``start()``), its sessions (made on the first partial) and its counters."""
 
     def __init__(self, turns: TurnPath, sessions: Callable[[], SpeculationSessions], face_dim: int) -> None:
         self._turns = turns
@@ -77,6 +77,7 @@ class TextSpeculator:
         self._running: Optional[bytes] = None  # key of the run in flight
         self._run_options: Optional[ort.RunOptions] = None
         self._done: Optional[Speculated] = None  # the last finished encoding
+        self._busy = False  # the thread holds a partial (making sessions, tokenising, encoding)
         self._turn_active = False  # a turn holds the cores: no new run starts
         self._since_turn = 0  # partials received since the last human turn
         self._counters = PartialCounters()
@@ -93,10 +94,12 @@ class TextSpeculator:
             if self._pending is not None:
                 c.partials_superseded += 1
             self._pending = turn
-            if self._thread is None and not self._stop:
-                self._thread = threading.Thread(target=self._loop, name="ugotme-speculate", daemon=True)
-                self._thread.start()
             self._cond.notify_all()
+
+    def start(self) -> None:
+        """Start the speculation thread (it sleeps until the first partial; sessions are made then)."""
+        self._thread = threading.Thread(target=self._loop, name="ugotme-speculate", daemon=True)
+        self._thread.start()
 
     def counters(self) -> PartialCounters:
         with self._cond:
@@ -106,7 +109,7 @@ class TextSpeculator:
         """Block until no partial is pending or being encoded (tests, offline runs)."""
         deadline = time.monotonic() + timeout
         with self._cond:
-            while self._pending is not None or self._running is not None:
+            while self._pending is not None or self._busy:
                 left = deadline - time.monotonic()
                 if left <= 0 or self._stop:
                     return False
@@ -161,6 +164,7 @@ class TextSpeculator:
             if self._stop:
                 return None
             turn, self._pending = self._pending, None
+            self._busy = True
             return turn
 
     def _loop(self) -> None:
@@ -176,6 +180,10 @@ class TextSpeculator:
                 self._run(turn, self._sessions)
             except Exception:
                 log.exception("speculative encoding failed")
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
 
     def _run(self, turn: Turn, sessions: SpeculationSessions) -> None:
         prompt = self._turns.prompt(turn, self._turns.context.turns)  # the context as it is now

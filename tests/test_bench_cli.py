@@ -69,7 +69,7 @@ def test_quick_bench_writes_json_and_plot(face_stub, tmp_path, capsys):
 
     out, png = tmp_path / "bench.json", tmp_path / "bench.png"
     code = main(["bench", "--bundle", str(face_stub), "--quick", "--turn-seconds", "1", "--turns", "2",
-                 "--json", str(out), "--plot", str(png)])
+                 "--partial-match", "0.5", "--json", str(out), "--plot", str(png)])
     assert code == 0
     printed = capsys.readouterr().out
     assert "| bundle | row |" in printed and "| target |" in printed
@@ -85,7 +85,14 @@ def test_quick_bench_writes_json_and_plot(face_stub, tmp_path, capsys):
     missing = [n for n in STAGE_ROWS + STREAM_ROWS if n not in rows]
     assert not missing, missing
     e2e = [r for n, r in rows.items() if n.startswith("turn end -> command")]
-    assert len(e2e) == 1 and e2e[0]["runs"] == 2
+    assert e2e[0]["runs"] == 2 and "partial" not in e2e[0]["name"]  # the cold turns come first
+    partial_rows = [r for r in e2e[1:] if "last partial" in r["name"]]
+    assert len(e2e) in (2, 3) and len(partial_rows) == len(e2e) - 1
+    assert sum(r["runs"] for r in partial_rows) == 2  # matched + differed turns
+    assert rows["turn path, no frames streaming (worker idle): turn end -> command"]["runs"] == 2
+    assert "vision worker during turns: frames decoded per s" in rows
+    cpu = rows["streaming + turns with partials: server CPU"]
+    assert "ugotme-vision" in cpu["notes"] and "ugotme-speculate" in cpu["notes"]
     for r in data["rows"]:
         assert r["bundle"] == label
         if "median" in r:
