@@ -225,7 +225,8 @@ class VisionWorker:
             if self._listeners:
                 self._tell(ref, done)
         self._next = ref.index + 1
-        if self.speculation.pending >= opt.encode_batch:
+        # a turn waiting for the lock takes it now; the queued crops are encoded after the turn
+        if self.speculation.pending >= opt.encode_batch and self._no_turn.is_set():
             self._safe(self.speculation.flush, opt.encode_batch)
         return True
 
