@@ -252,6 +252,9 @@ class Engine:
             except TurnError:  # e.g. the training prompt needs a speaker name the turn lacks
                 self._tally.add(turn_errors=1)
                 raise
+            finally:
+                if self._speculator is not None:  # speculation goes on, with the new context
+                    self._speculator.release()
 
     def _robot_turn(self, turn: Turn, turn_id: int, end: float, t0: float) -> TurnResult:
         self._turns.context.add(turn)
@@ -267,11 +270,7 @@ class Engine:
         notes = match.notes(start, self._neutral)
         request = self._face_request(match)
         with self._worker.paused() as pause:  # the worker parks at once: the graphs get both cores
-            try:
-                text, probs = self._text_states(turn, notes)
-            finally:
-                if self._speculator is not None:
-                    self._speculator.release()
+            text, probs = self._text_states(turn, notes)
             timings.tokenize_ms, timings.text_encoder_ms = text.tokenize_ms, text.encode_ms
             early = None
             if not self._faces_into_fusion:  # text alone: answered before the vision lock

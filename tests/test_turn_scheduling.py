@@ -57,10 +57,12 @@ def _opts(**kw) -> EngineOptions:
     return EngineOptions(seed=0, use_faces="always", focus_every=0, vision_stride="off", **kw)
 
 
-def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle, scene_jpegs):
-    """The worker is held inside a frame's cascade when the turn arrives: it parks there (the
-    text encoder runs while it is parked), the frame is finished after the text encoder, every
-    frame is decoded exactly once, and the answer equals the no-worker path's."""
+@pytest.mark.parametrize("where", ["detector", "encoder"])
+def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle, scene_jpegs, where):
+    """The worker is held inside a frame's cascade (or a batch of face encodings) when the turn
+    arrives: it parks there (the text encoder runs while it is parked), the frame is finished
+    after the text encoder, every frame is decoded exactly once, and the answer equals the
+    no-worker path's."""
     with Engine.from_bundle(default_bundle, _opts(worker=False)) as cold:
         for i, data in enumerate(scene_jpegs):
             cold.push_frame(data, i / FPS, i)
@@ -77,7 +79,10 @@ def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle
                 assert go.wait(30)
             real()
 
-        eng._store.detector.checkpoint = held_checkpoint
+        if where == "detector":
+            eng._store.detector.checkpoint = held_checkpoint
+        else:
+            eng._store.encoder.checkpoint = held_checkpoint
         parked_while_encoding: list[bool] = []
         text = eng._turns.text
         real_encode = text.encode
