@@ -282,7 +282,7 @@ class Engine:
             self._worker.end_stream(end)
             timings.vision_tail_ms = (time.perf_counter() - t) * 1e3
             fused = faces.embeddings if self._faces_into_fusion else faces.embeddings[:0]
-            answer = early or self._turns.answer(text, fused)
+            answer = early if early is not None else self._turns.answer(text, fused)
         timings.fusion_ms, timings.policy_ms = answer.fusion_ms, answer.policy_ms
         notes.extend(faces.notes)
         notes.extend(face_notes(faces, fused=self._faces_into_fusion, use_faces=self.options.use_faces,
@@ -306,7 +306,9 @@ class Engine:
             return self._turns.encode(prompt), None
         done, waited_ms = self._speculator.claim(prompt)
         if done is None:
-            return self._turns.encode(prompt), None
+            text = self._turns.encode(prompt)
+            self._speculator.note_cold(text.encode_ms)
+            return text, None
         notes.append(Note(NoteCode.SPECULATIVE_TEXT))
         return dataclasses.replace(done.states, tokenize_ms=prompt.tokenize_ms, encode_ms=waited_ms), \
             done.probabilities

@@ -1,7 +1,8 @@
 """Speculative turns: the newest interim transcript's prompt encoded while the person still speaks.
 
 Streaming ASR hands over partial transcripts (``Engine.on_partial``). ``TextSpeculator`` keeps the
-newest one (a newer partial supersedes one not yet started) and encodes its prompt, with the
+newest one (a newer partial supersedes one not yet started and cancels the run for an older one:
+only the newest can still become the final text) and encodes its prompt, with the
 dialogue context as it is then, on its own thread with a one-thread text-encoder session, so the
 vision worker keeps the other core. At most one run is in flight. When the turn arrives the Engine
 ``claim``s the encoding of the turn's exact prompt: it is reused only when the token ids and mask
@@ -41,8 +42,8 @@ class PartialCounters:
     partials_encoded: int = 0  # speculative text-encoder runs completed
     partials_hit: int = 0  # human turns whose prompt equalled an encoded partial's
     partials_missed: int = 0  # human turns with partials but none encoded for their final prompt
-    partials_superseded: int = 0  # replaced by a newer one, or overtaken by the turn, before encoding
-    partials_cancelled: int = 0  # runs in flight stopped because the turn's prompt differed
+    partials_superseded: int = 0  # replaced by a newer one (waiting, or its run cancelled), or overtaken by the turn
+    partials_cancelled: int = 0  # runs in flight stopped at turn end because the turn's prompt differed
 
 
 @dataclass(frozen=True)
@@ -75,7 +76,11 @@ class TextSpeculator:
         self._cond = threading.Condition()
         self._pending: Optional[Turn] = None  # the newest partial not yet started
         self._running: Optional[bytes] = None  # key of the run in flight
+        self._running_turn: Optional[Turn] = None  # ... and its partial
         self._run_options: Optional[ort.RunOptions] = None
+        self._run_started = 0.0  # perf_counter() when the run in flight started
+        self._run_ms: Optional[float] = None  # running mean of finished speculative runs
+        self._cold_ms: Optional[float] = None  # running mean of the turn path's own runs (note_cold)
         self._done: Optional[Speculated] = None  # the last finished encoding
         self._busy = False  # the thread holds a partial (making sessions, tokenising, encoding)
         self._turn_active = False  # a turn holds the cores: no new run starts
@@ -86,12 +91,19 @@ class TextSpeculator:
 
     # --- any thread --------------------------------------------------------------------------
     def submit(self, turn: Turn) -> None:
-        """Take a partial transcript (already admitted); never waits for inference."""
+        """Take a partial transcript (already admitted); never waits for inference. It supersedes
+        the one waiting and cancels the run in flight for an older one (only the newest can still
+        become the final text), unless it repeats that run's text."""
         with self._cond:
             c = self._counters
             c.partials_received += 1
             self._since_turn += 1
+            if self._running_turn == turn and self._pending is None:
+                return  # the same hypothesis again: its run goes on
             if self._pending is not None:
+                c.partials_superseded += 1
+            elif self._run_options is not None and not self._run_options.terminate:
+                self._run_options.terminate = True
                 c.partials_superseded += 1
             self._pending = turn
             self._cond.notify_all()
@@ -129,8 +141,9 @@ class TextSpeculator:
     # --- the turn thread ---------------------------------------------------------------------
     def claim(self, prompt: Prompt) -> tuple[Optional[Speculated], float]:
         """(Turn end.) The speculative encoding of exactly ``prompt`` (waiting for it when it is
-        the run in flight) or None; another run in flight is cancelled and waited for, so the
-        turn gets the cores. No run starts until ``release``. Returns it and the ms waited."""
+        the run in flight and should end sooner than a run on both cores) or None; another run in
+        flight is cancelled and waited for, so the turn gets the cores. No run starts until
+        ``release``. Returns it and the ms waited."""
         t0 = time.perf_counter()
         with self._cond:
             self._turn_active = True
@@ -139,7 +152,8 @@ class TextSpeculator:
             if self._pending is not None:  # arrived too late to be encoded before the turn
                 self._pending = None
                 self._counters.partials_superseded += 1
-            if self._running is not None and self._running != prompt.key and self._run_options is not None:
+            if self._running is not None and self._run_options is not None and (
+                    self._running != prompt.key or not self._worth_waiting()):
                 self._run_options.terminate = True
             while self._running is not None:
                 self._cond.wait(0.05)
@@ -149,6 +163,20 @@ class TextSpeculator:
             elif had:
                 self._counters.partials_missed += 1
         return done, (time.perf_counter() - t0) * 1e3
+
+    def _worth_waiting(self) -> bool:
+        """(Lock held.) Whether the run in flight for the turn's prompt should end sooner than the
+        turn path's own run would take (both cores): else it is cancelled and the turn goes cold.
+        Without both figures yet: wait."""
+        if self._run_ms is None or self._cold_ms is None:
+            return True
+        left = self._run_ms - (time.perf_counter() - self._run_started) * 1e3
+        return left <= self._cold_ms
+
+    def note_cold(self, encode_ms: float) -> None:
+        """(Turn end.) The turn path encoded the prompt itself in ``encode_ms``."""
+        with self._cond:
+            self._cold_ms = _mean(self._cold_ms, encode_ms)
 
     def release(self) -> None:
         """(Turn end.) The turn is answered: speculation may run again."""
@@ -194,7 +222,8 @@ class TextSpeculator:
                 return
             if self._done is not None and self._done.key == prompt.key:
                 return  # the same prompt again (a repeated partial)
-            self._running, self._run_options = prompt.key, options
+            self._running, self._running_turn, self._run_options = prompt.key, turn, options
+            self._run_started = time.perf_counter()
         done: Optional[Speculated] = None
         try:
             states = self._turns.encode(prompt, sessions.text, options)
@@ -207,10 +236,17 @@ class TextSpeculator:
             log.debug("speculative run cancelled: %s", exc)
         finally:
             with self._cond:
-                self._running = self._run_options = None
+                superseded = self._pending is not None  # a newer partial cancelled it (counted then)
+                self._running = self._running_turn = self._run_options = None
                 if done is not None:
                     self._done = done
                     self._counters.partials_encoded += 1
-                elif options.terminate:
+                    self._run_ms = _mean(self._run_ms, done.states.encode_ms)
+                elif options.terminate and not superseded:
                     self._counters.partials_cancelled += 1
                 self._cond.notify_all()
+
+
+def _mean(mean: Optional[float], value: float, weight: float = 0.2) -> float:
+    """An exponential running mean (the first value starts it)."""
+    return value if mean is None else (1.0 - weight) * mean + weight * value

@@ -5,7 +5,6 @@ Real engines: the default bundle (real MiniLM, MTCNN, face encoder) and the stub
 
 from __future__ import annotations
 
-import threading
 import time
 
 import cv2
@@ -92,22 +91,26 @@ def test_wrong_partial_or_changed_context_gives_exactly_the_cold_answer(default_
 
 
 def test_newest_partial_wins_and_a_mismatching_run_is_cancelled(default_bundle):
-    """A run in flight for another prompt is cancelled at turn end (its session stops), partials
-    queued behind it are superseded, and the turn is answered cold."""
+    """A newer partial cancels the run in flight for an older one (its session stops) and is
+    encoded next; a run in flight for another prompt is cancelled at turn end, and the turn is
+    answered cold."""
     with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as want_eng:
         want = want_eng.on_turn(FINAL, None, 1.0, duration=0.0)
     with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as eng:
         spec = eng._speculator
-        started, cancelled = threading.Event(), threading.Event()
+        runs: list[str] = []
+        stopped: list[str] = []
         real = eng._speculation_sessions
+        tokenizer = eng._turns.tokenizer
 
         class Blocking:  # a text encoder whose run lasts until it is terminated
             def encode(self, ids, mask, run_options=None):
-                started.set()
+                text = tokenizer._tk.decode(ids[0].tolist())
+                runs.append(text)
                 until = time.monotonic() + 30
                 while not run_options.terminate and time.monotonic() < until:
                     time.sleep(0.001)
-                cancelled.set()
+                stopped.append(text)
                 raise RuntimeError("terminated")
 
         def sessions():
@@ -115,16 +118,55 @@ def test_newest_partial_wins_and_a_mismatching_run_is_cancelled(default_bundle):
             return type(made)(Blocking(), made.fusion)
 
         spec._make_sessions = sessions
+
+        def wait_for(cond) -> None:
+            until = time.monotonic() + 60
+            while not cond() and time.monotonic() < until:
+                time.sleep(0.005)
+            assert cond()
+
         eng.on_partial("I can't")
-        assert started.wait(60)
-        eng.on_partial("I can't believe")  # waits behind the run in flight
-        eng.on_partial("I can't believe it")  # supersedes the one waiting
+        wait_for(lambda: len(runs) == 1)
+        eng.on_partial("I can't")  # the same hypothesis again: its run goes on
+        eng.on_partial("I can't believe it")  # cancels the run for the older partial
+        wait_for(lambda: len(runs) == 2 and len(stopped) == 1)
+        assert "believe" in runs[1] and "believe" not in stopped[0]
+        r = eng.on_turn(FINAL, None, 1.0, duration=0.0)  # cancels the run for "I can't believe it"
+        s = eng.stats()
+    assert len(stopped) == 2
+    assert NoteCode.SPECULATIVE_TEXT not in _codes(r) and r.probabilities == want.probabilities
+    assert (s.partials_received, s.partials_superseded, s.partials_cancelled) == (3, 1, 1)
+    assert (s.partials_hit, s.partials_missed, s.partials_encoded) == (0, 1, 0)
+
+
+def test_a_matching_run_expected_to_end_later_than_a_cold_one_is_cancelled(default_bundle):
+    """The run in flight is for the final prompt, but (by the running means) it would end later
+    than the turn path's own run on both cores: it is cancelled and the turn goes cold."""
+    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as want_eng:
+        want = want_eng.on_turn(FINAL, None, 1.0, duration=0.0)
+    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as eng:
+        spec = eng._speculator
+        started: list[bool] = []
+        real = eng._speculation_sessions
+
+        class Slow:
+            def encode(self, ids, mask, run_options=None):
+                started.append(True)
+                until = time.monotonic() + 30
+                while not run_options.terminate and time.monotonic() < until:
+                    time.sleep(0.001)
+                raise RuntimeError("terminated")
+
+        spec._make_sessions = lambda: type(real())(Slow(), None)
+        spec._run_ms, spec._cold_ms = 10_000.0, 1.0  # runs of 10 s against 1 ms cold
+        eng.on_partial(FINAL)
+        until = time.monotonic() + 60
+        while not started and time.monotonic() < until:
+            time.sleep(0.005)
         r = eng.on_turn(FINAL, None, 1.0, duration=0.0)
         s = eng.stats()
-    assert cancelled.is_set()
     assert NoteCode.SPECULATIVE_TEXT not in _codes(r) and r.probabilities == want.probabilities
-    assert (s.partials_received, s.partials_cancelled, s.partials_superseded) == (3, 1, 2)
-    assert (s.partials_hit, s.partials_missed, s.partials_encoded) == (0, 1, 0)
+    assert (s.partials_cancelled, s.partials_hit, s.partials_missed) == (1, 0, 1)
 
 
 def test_bad_partials_are_refused_and_off_means_off(stub_bundle):
