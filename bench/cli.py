@@ -49,6 +49,7 @@ class BenchOptions:
     exact_view: bool = False
     use_faces: str = "always"
     partial_match: Optional[float] = None
+    partial_lead_s: float = 0.6
     quiet_turns: Optional[int] = None
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
@@ -62,6 +63,8 @@ class BenchOptions:
             raise ValueError("threads must be >= 1, soak >= 0, turn seconds > 0")
         if self.partial_match is not None and not 0.0 <= self.partial_match <= 1.0:
             raise ValueError(f"partial match rate must be in [0, 1], got {self.partial_match}")
+        if self.partial_match is not None and not 0.0 <= self.partial_lead_s < self.turn_seconds:
+            raise ValueError(f"partial lead must be in [0, turn seconds), got {self.partial_lead_s}")
         if self.quiet_turns is not None and self.quiet_turns < 0:
             raise ValueError(f"quiet turns must be >= 0, got {self.quiet_turns}")
 
@@ -104,6 +107,9 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="after the cold turns, as many turns again preceded by interim transcripts "
                         "(turn_partial) whose last one equals the final text with this probability (e.g. 0.8; "
                         "otherwise it lacks the last word): rows for matched and differing turns. Default: off")
+    p.add_argument("--partial-lead", type=float, default=0.6, metavar="SECONDS",
+                   help="with --partial-match: the last partial comes this long before the turn (a streaming "
+                        "ASR's endpointing silence; default 0.6 s; the two before it 0.4 s and 1 s earlier)")
     p.add_argument("--quiet-turns", type=int, default=None,
                    help="timed turns before any frame is streamed (the turn path with the vision worker idle; "
                         "default 3, quick 2; 0: skip)")
@@ -125,7 +131,7 @@ def _run_cli(args: argparse.Namespace) -> int:
                             meld_dir=args.meld_dir, server_log=args.server_log,
                             baseline_turns=args.baseline_turns, exact_view=args.exact_view,
                             use_faces=args.use_faces, partial_match=args.partial_match,
-                            quiet_turns=args.quiet_turns,
+                            quiet_turns=args.quiet_turns, partial_lead_s=args.partial_lead,
                             extra_meta={"argv": list(sys.argv)})
     except ValueError as exc:
         log.error("%s", exc)
@@ -164,6 +170,7 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
         warmup_turns=1 if opts.quick else 2, idle_seconds=2.0 if opts.quick else 8.0,
         turn_seconds=opts.turn_seconds, soak_minutes=opts.soak_minutes, precision=opts.precision,
         use_faces=opts.use_faces, distinct_frames=10 if opts.quick else 50, partial_match=opts.partial_match,
+        partial_lead_s=opts.partial_lead_s,
         quiet_turns=opts.quiet_turns if opts.quiet_turns is not None else (2 if opts.quick else 3))
     # No warm-up turn: the torch stage rows ran the same models just before; each turn is ~30 s.
     baseline_runs = opts.baseline_turns or (1 if opts.quick else 2)
@@ -180,7 +187,8 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
         "stream": {"fps": stream_opts.fps, "size": f"{stream_opts.width}x{stream_opts.height}",
                    "turn_seconds": stream_opts.turn_seconds, "turns": stream_opts.turns,
                    "precision": stream_opts.precision, "use_faces": stream_opts.use_faces,
-                   "partial_match": stream_opts.partial_match, "quiet_turns": stream_opts.quiet_turns},
+                   "partial_match": stream_opts.partial_match, "partial_lead_s": stream_opts.partial_lead_s,
+                   "quiet_turns": stream_opts.quiet_turns},
         "bundles": {}, "load_average_start": list(load_average())}
     rows = []
     for bundle in opts.bundles:

@@ -12,7 +12,9 @@ Phases: ``quiet_turns`` turns before any frame is streamed (the turn path with t
 idle), ``idle_seconds`` of streaming alone (can the vision worker keep up with 25 FPS, and at what
 CPU share?), ``warmup_turns`` untimed turns, ``turns`` timed cold turns (no partial transcripts),
 then with ``partial_match`` set as many turns again preceded by timed ``turn_partial`` messages
-(the last one equals the final text with that probability, else it lacks the last word), then
+(three, ``partial_lead_s`` + 1.0 / + 0.4 / + 0 s before the turn end: a streaming ASR's final
+follows its last interim hypothesis by the endpointing silence; the last one equals the final text
+with that probability, else it lacks the last word), then
 optionally a soak (``soak_minutes``) with RSS sampled every ``rss_every_s``. CPU is reported per
 named server thread (the names and native ids the server process reports at start; task times
 via psutil) and for the rest (onnxruntime's pool threads).
@@ -69,7 +71,7 @@ class StreamOptions:
     turn_timeout_s: float = 60.0
     quiet_turns: int = 3  # timed turns before streaming starts (worker idle); 0: skip
     partial_match: Optional[float] = None  # with partials: probability that the last one is the final text
-    partial_offsets_s: tuple[float, ...] = (1.2, 0.7, 0.25)  # partials sent this long before each turn end
+    partial_lead_s: float = 0.6  # the last partial comes this long before the turn (ASR endpointing)
     seed: int = 0
 
 
@@ -310,12 +312,14 @@ class _TurnDriver:
         self.records: list[dict[str, Any]] = []
         self.last_end = time.time()
         self._rng = random.Random(options.seed)
+        lead = options.partial_lead_s
+        self._offsets = (lead + 1.0, lead + 0.4, lead)
 
     def _partials(self, utt: str) -> tuple[str, list[str]]:
         """The turn's kind and its partial transcripts: growing prefixes whose last one is the
         final text ("matched", with probability partial_match) or lacks its last word ("differed")."""
         words = utt.split()
-        n = len(self.options.partial_offsets_s)
+        n = len(self._offsets)
         prefixes = [" ".join(words[:max(1, round(len(words) * (i + 1) / n))]) for i in range(n)]
         if self._rng.random() < float(self.options.partial_match or 0.0):
             return "matched", prefixes[:-1] + [utt]
@@ -336,7 +340,7 @@ class _TurnDriver:
         texts: list[str] = []
         if partials:
             kind, texts = self._partials(utt)
-        for offset, partial in zip(self.options.partial_offsets_s, texts):
+        for offset, partial in zip(self._offsets, texts):
             _sleep_until(end_at - offset)
             self.link.turn_partial(partial, time.time())
         _sleep_until(end_at)

@@ -323,7 +323,7 @@ class Engine:
             tail_limit=opt.tail_max_frames if bounded else None,
             tail_limit_with_faces=opt.tail_max_frames_with_faces if bounded else None,
             face_limit=opt.tail_max_faces if bounded else None,
-            process_tail=self._faces_into_fusion or not bounded)
+            process_tail=self._faces_into_fusion or not bounded, encode_threads=opt.turn_threads)
 
     # --- neutral faces, reset, stats, close ---------------------------------------------------
     def register_neutral(self, person_id: str, image: Buffer, fmt: str = "jpeg",
@@ -377,6 +377,7 @@ class Engine:
         if self._speculator is not None:
             self._speculator.stop()
         self._worker.stop()
+        self._store.close()
         self._bundle.sessions.clear()
 
     def __enter__(self) -> "Engine":

@@ -56,6 +56,7 @@ class TurnFaceRequest:
       frames already hold a speaker face. face_limit: at most this many faces encoded now; None: all.
     process_tail: False: frames the worker has not reached are left to it and counted as skipped
       (a turn that does not fuse faces only counts them: no detection at its end).
+    encode_threads: faces encoded now are split over this many threads (2: both cores).
     """
 
     max_frames: int
@@ -67,6 +68,7 @@ class TurnFaceRequest:
     tail_limit_with_faces: Optional[int] = None
     face_limit: Optional[int] = None
     process_tail: bool = True
+    encode_threads: int = 1
 
 
 @dataclass
@@ -214,7 +216,8 @@ def turn_faces(store: FrameStore, spec: Speculation, refs: list[FrameRef], req: 
     keys = [store.key(neutral_key, k) for _, k in usable]
     missing = [(ref.slot, key) for (ref, _), key in zip(usable, keys) if not store.has_embedding(ref, key)]
     if missing:
-        store.encode_slots([m[0] for m in missing], [m[1] for m in missing], neutral_face)  # type: ignore[arg-type]
+        store.encode_slots([m[0] for m in missing], [m[1] for m in missing], neutral_face,  # type: ignore[arg-type]
+                           threads=req.encode_threads)
     emb = np.stack([store.embedding(ref) for ref, _ in usable]).astype(np.float32, copy=False)
     return TurnFaces(emb, len(refs), len(win.seq), skipped, win.tail, len(missing),
                      len(usable) - len(missing), notes, failed)

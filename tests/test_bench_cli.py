@@ -69,7 +69,7 @@ def test_quick_bench_writes_json_and_plot(face_stub, tmp_path, capsys):
 
     out, png = tmp_path / "bench.json", tmp_path / "bench.png"
     code = main(["bench", "--bundle", str(face_stub), "--quick", "--turn-seconds", "1", "--turns", "2",
-                 "--partial-match", "0.5", "--json", str(out), "--plot", str(png)])
+                 "--partial-match", "0.5", "--partial-lead", "0.2", "--json", str(out), "--plot", str(png)])
     assert code == 0
     printed = capsys.readouterr().out
     assert "| bundle | row |" in printed and "| target |" in printed

@@ -136,3 +136,25 @@ def test_turns_while_streaming_keep_every_frame(default_bundle, scene_jpegs):
         assert eng.wait_idle(60)
         s = eng.stats()
     assert s.frames_decoded == 24 and s.frames_strided == 0 and s.frames_dropped == 0
+
+
+def test_a_tail_split_over_two_threads_encodes_as_one(default_bundle, scene_jpegs):
+    """The turn's tail encodes its faces on two threads (one session, both cores): the same
+    embeddings as one thread's batches."""
+    with Engine.from_bundle(default_bundle, _opts(worker=False)) as eng:
+        for i, data in enumerate(scene_jpegs):
+            eng.push_frame(data, i / FPS, i)
+        r = eng.on_turn("hello", 0.0, 1.0)
+        assert r.face_frames == len(scene_jpegs)
+        store = eng._store
+        refs = eng._ring.window(0.0, 1.0)
+        slots = [ref.slot for ref in refs]
+        keys = [("test", i) for i in range(len(slots))]
+        neutral = np.zeros(eng._pre.shape, np.float32)
+        store.preprocess_crop(slots[0], neutral)
+        store.encode_slots(slots, keys, neutral, threads=1)
+        one = np.stack([store.embedding(ref) for ref in refs])
+        store.encode_slots(slots, keys, neutral, threads=2)
+        two = np.stack([store.embedding(ref) for ref in refs])
+    assert np.abs(one).max() > 0
+    np.testing.assert_allclose(two, one, atol=1e-5)
