@@ -275,11 +275,12 @@ class Engine:
             early = None
             if not self._faces_into_fusion:  # text alone: answered before the vision lock
                 early = self._turns.answer(text, np.zeros((0, self._store.dim), np.float32), probs)
-            timings.vision_wait_ms = pause.wait()
+            # a turn that only reads the store does not wait for a parked frame to finish
+            timings.vision_wait_ms = pause.wait() if request.process_tail else pause.quiesce()
             t = time.perf_counter()
             refs = self._ring.window(match.start, end)
             faces = turn_faces(self._store, self._worker.speculation, refs, request)
-            self._worker.end_stream(end)
+            self._worker.end_stream(end, now=pause.held)
             timings.vision_tail_ms = (time.perf_counter() - t) * 1e3
             fused = faces.embeddings if self._faces_into_fusion else faces.embeddings[:0]
             answer = early if early is not None else self._turns.answer(text, fused)

@@ -47,10 +47,12 @@ class WorkerOptions:
 class Pause:
     """A turn's hold on the worker (see the module docstring); ``wait`` takes the vision lock once."""
 
-    def __init__(self, lock: threading.Lock, cores_free: threading.Event) -> None:
+    def __init__(self, lock: threading.Lock, cores_free: threading.Event, parked: Callable[[], bool]) -> None:
         self._lock = lock
         self._cores_free = cores_free
+        self._parked = parked
         self.held = False
+        self.quiet = False  # quiesce() found the worker parked: the store is read without the lock
 
     def wait(self) -> float:
         """Let a parked frame finish, then take the vision lock; returns the ms waited."""
@@ -59,6 +61,19 @@ class Pause:
             self._cores_free.set()  # a frame parked at a checkpoint goes on to its end
             self._lock.acquire()
             self.held = True
+        return (time.perf_counter() - t0) * 1e3
+
+    def quiesce(self) -> float:
+        """For reading the frame store only: the vision lock, or the worker parked at a checkpoint
+        (it stays parked until the block ends, so nothing in the store changes and its frame in
+        flight is finished after the turn). Returns the ms waited (until the worker's next
+        checkpoint at most)."""
+        t0 = time.perf_counter()
+        while not self.held and not self.quiet:
+            if self._lock.acquire(timeout=0.0005):
+                self.held = True
+            elif self._parked():
+                self.quiet = True
         return (time.perf_counter() - t0) * 1e3
 
 
@@ -129,7 +144,7 @@ class VisionWorker:
         """Hold the worker for the block: it stops or parks at its next check; ``wait()`` takes the lock."""
         self._no_turn.clear()
         self._cores_free.clear()
-        pause = Pause(self._lock, self._cores_free)
+        pause = Pause(self._lock, self._cores_free, lambda: self.parked)
         try:
             yield pause
         finally:
@@ -138,9 +153,14 @@ class VisionWorker:
                 self._lock.release()
             self._no_turn.set()
 
-    def end_stream(self, end: float) -> None:
-        """(Paused, lock held.) A human turn ending at ``end`` was answered: restart the speculation
-        and post the implicit hint for a follow-on utterance."""
+    def end_stream(self, end: float, now: bool = True) -> None:
+        """(Paused.) A human turn ending at ``end`` was answered: restart the speculation and post
+        the implicit hint for a follow-on utterance. ``now``: the lock is held, restart at once;
+        else (the worker parked mid-frame, quiesce()) before its next frame, after the parked one."""
+        if not now:
+            self.hints.end_turn(end)
+            self._stream_reset.set()
+            return
         self._stream_reset.clear()
         self.speculation.reset()
         self.hints.end_turn(end)

@@ -158,3 +158,49 @@ def test_a_tail_split_over_two_threads_encodes_as_one(default_bundle, scene_jpeg
         two = np.stack([store.embedding(ref) for ref in refs])
     assert np.abs(one).max() > 0
     np.testing.assert_allclose(two, one, atol=1e-5)
+
+
+def test_a_text_only_turn_does_not_wait_for_the_parked_frame(default_bundle, scene_jpegs):
+    """Faces not fused (use_faces="auto", untrained encoder), bounded mode: the turn reads the
+    store while the worker stays parked mid-frame, answers as the no-worker path, and the parked
+    frame is finished after the turn (decoded once, the stream restarted after it)."""
+    text = "I can't believe it, that's amazing!"
+    with Engine.from_bundle(default_bundle, EngineOptions(seed=0, worker=False)) as cold:
+        want = cold.on_turn(text, 0.0, 1.0)
+    with Engine.from_bundle(default_bundle, EngineOptions(seed=0, focus_every=0)) as eng:
+        worker = eng._worker
+        real = worker.checkpoint
+        in_frame, go = threading.Event(), threading.Event()
+
+        def held_checkpoint() -> None:
+            if not in_frame.is_set():
+                in_frame.set()
+                assert go.wait(30)
+            real()
+
+        eng._store.detector.checkpoint = held_checkpoint
+        parked_at_end: list[bool] = []
+        real_end = worker.end_stream
+
+        def end_stream(end, now=True):
+            parked_at_end.append(worker.parked)
+            real_end(end, now)
+
+        worker.end_stream = end_stream  # type: ignore[method-assign]
+        for i, data in enumerate(scene_jpegs):
+            eng.push_frame(data, i / FPS, i)
+        assert in_frame.wait(30)
+        result: list = []
+        turn = threading.Thread(target=lambda: result.append(eng.on_turn(text, 0.0, 1.0)))
+        turn.start()
+        deadline = time.monotonic() + 30
+        while worker._cores_free.is_set() and time.monotonic() < deadline:
+            time.sleep(0.001)
+        go.set()
+        turn.join(60)
+        assert not turn.is_alive() and result
+        assert eng.wait_idle(60)
+        s = eng.stats()
+    assert parked_at_end == [True]  # the turn's vision bookkeeping ran with the frame parked
+    assert s.frames_decoded == len(scene_jpegs) and s.frames_dropped == 0
+    assert result[0].probabilities == pytest.approx(want.probabilities, abs=1e-6)
