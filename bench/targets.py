@@ -4,7 +4,8 @@ Targets (DESIGN.md section 4, issue 5): paper-size int8 (masked variant, real te
 end -> command p50 <= 150 ms and p95 <= 250 ms while streaming; >= 20x faster than the PyTorch
 baseline end to end; MTCNN cascade >= 1.5x faster than facenet-style eager; 25 FPS 1280x720
 sustained using at most one core; peak RSS <= 1.5 GB (paper-size int8) / 400 MB (default); RSS
-growth < 20 MB over 10 minutes.
+growth < 20 MB over 10 minutes; issue 14: p50 <= 60 ms and p95 <= 100 ms when the last
+partial transcript matched the final text.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ __all__ = ["evaluate", "format_targets"]
 
 TURN_P50_MS = 150.0
 TURN_P95_MS = 250.0
+MATCHED_P50_MS = 60.0
+MATCHED_P95_MS = 100.0
 E2E_SPEEDUP = 20.0
 MTCNN_SPEEDUP = 1.5
 STREAM_FPS = 25.0
@@ -43,7 +46,7 @@ def evaluate(rows: Sequence[Any], meta: dict[str, Any]) -> list[dict[str, Any]]:
         mine = [r for r in rows if r.bundle == label]
         named = {r.name: r for r in mine}
         paper = info.get("name") == "ugotme-paper-size"
-        e2e = next((r for r in mine if r.name.startswith("turn end -> command")), None)
+        e2e = next((r for r in mine if r.name.startswith("turn end -> command") and "partial" not in r.name), None)
         if e2e is not None and e2e.latency is not None:
             if paper and info.get("variant") == "masked" and info.get("padding") == "dynamic":
                 scope = "the target's configuration"
@@ -55,12 +58,18 @@ def evaluate(rows: Sequence[Any], meta: dict[str, Any]) -> list[dict[str, Any]]:
             out.append(_target("turn end -> command p95", label, e2e.latency.p95, TURN_P95_MS, False, "ms", scope))
             if e2e.ratio is not None:
                 out.append(_target("end to end vs PyTorch baseline", label, e2e.ratio, E2E_SPEEDUP, True, "x"))
+            matched = next((r for r in mine if r.name.endswith("last partial matched") and r.latency), None)
+            if matched is not None:
+                out.append(_target("turn end -> command p50, last partial matched", label, matched.latency.median,
+                                   MATCHED_P50_MS, False, "ms", scope))
+                out.append(_target("turn end -> command p95, last partial matched", label, matched.latency.p95,
+                                   MATCHED_P95_MS, False, "ms", scope))
         for size in ("640x480", "1280x720"):
             r = named.get(f"mtcnn {size} ours fp32")
             if r is not None and r.ratio is not None:
                 out.append(_target(f"MTCNN {size} vs eager", label, r.ratio, MTCNN_SPEEDUP, True, "x",
                                    "same frame, full resolution, fp32"))
-        for phase in ("streaming only", "streaming + turns"):
+        for phase in ("streaming only", "streaming + turns", "streaming + turns with partials"):
             fps = named.get(f"{phase}: frames decoded per s")
             cpu = named.get(f"{phase}: server CPU")
             if fps is not None:
