@@ -128,6 +128,11 @@ class ObservedEngine:
         if begin is not None:  # optional for engines, as for the server
             begin(start, person_id)
 
+    def on_partial(self, text: str, speaker: Optional[str] = None) -> None:
+        partial = getattr(self.engine, "on_partial", None)
+        if partial is not None:  # optional for engines, as for the server
+            partial(text, speaker=speaker)
+
     def reset(self) -> None:
         self.engine.reset()
         self._tell("on_reset", DialogueReset(time.time()))

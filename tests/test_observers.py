@@ -70,6 +70,7 @@ def test_observers_see_frames_turns_and_resets_and_a_broken_one_is_dropped(jpeg:
         for i in range(5):
             assert push(link, jpeg, 10.0 + i * 0.04)
         assert wait_for(lambda: len(good.of(FrameReceived)) == 5)
+        assert link.turn_partial("I am so happy", 10.15, speaker="Ann").id > 0  # reaches the engine
         reply = link.turn("I am so happy today!", end=10.2, start=10.0, speaker="Ann")
         link.reset()
         link.send_frame(bad, 11.0, fmt="rgb8", width=4, height=4)  # refused by the engine: not observed
@@ -86,6 +87,7 @@ def test_observers_see_frames_turns_and_resets_and_a_broken_one_is_dropped(jpeg:
     assert turn.result.emotion == reply.emotion and turn.answered_at >= turn.received_at
     assert broken.events == [] and good.closed == 1 and broken.closed == 1
     assert reply.emotion == "joy"  # the broken observer changed nothing for the robot
+    assert [(c.text, c.speaker) for c in engine.calls if c.kind == "partial"] == [("I am so happy", "Ann")]
 
 
 def test_engine_vision_listener_gets_each_processed_frame(tmp_path, mtcnn_dir) -> None:
