@@ -108,7 +108,22 @@ def test_masked_dynamic_is_padding_invariant(pieces):
     names = [g.name for g in fcfg.agreement_gates]
     assert names == ["argmax dynamic vs exact padding", "logits dynamic vs exact padding"]
     assert all(g.passed for g in fcfg.agreement_gates)
-    assert fcfg.agreement_gates[1].value < 1e-4  # masks make padding irrelevant
+    assert fcfg.agreement_gates[1].value <= 1e-5  # masks make padding irrelevant
+    # the runtime's pad_faces: real face slots vs the 100 padded slots, through the same graph
+    import dataclasses
+
+    from ugotme.runtime.fusion import pad_faces
+    out, models, rows, _ = pieces
+    states, tmask = fx.text_states_onnx(out / "text_encoder.onnx", rows[:1], models["masked"].config.pad_id, None)
+    emb = np.random.default_rng(5).standard_normal((6, models["masked"].config.face_dim)).astype(np.float32)
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    logits = {}
+    for padding in ("dynamic", "exact"):
+        faces, fmask = pad_faces(emb, dataclasses.replace(fcfg, padding=padding))
+        assert faces.shape[1] == (6 if padding == "dynamic" else fcfg.max_frames)
+        logits[padding] = sess.run(None, {"text_states": states, "text_mask": tmask,
+                                          "face_embeddings": faces, "face_mask": fmask})[0]
+    assert np.abs(logits["dynamic"] - logits["exact"]).max() <= 1e-5
     assert spec.int8_status == "kept" or spec.int8_status.startswith("rejected: ")
     if spec.int8_status == "kept":
         assert (folder / "fusion.int8.onnx").is_file() and spec.files["int8"].gates

@@ -305,3 +305,29 @@ def test_face_on_the_border_is_found(detector, scenes):
     # clipped crops (the box extends past the frame) go through the cascade as facenet's do
     faces = detector.detect(scenes["border"], "RGB")
     assert len(faces) == 1 and faces[0].box[0] < 0 and faces[0].box[1] < 0
+
+
+class _Yield(Exception):
+    pass
+
+
+def test_checkpoint_is_called_between_stages_and_can_stop_the_frame(mtcnn_dir, scenes):
+    det = FaceDetector(*mtcnn_sessions(mtcnn_dir), DetectorConfig())
+    img = scenes["astronaut"]
+    want = det.detect(img, "RGB")
+    calls = []
+    det.checkpoint = lambda: calls.append(len(calls))
+    assert det.detect(img, "RGB") == want  # the checkpoint changes nothing
+    levels = len(pyramid_scales(*img.shape[:2], DetectorConfig()))
+    assert len(calls) == levels + 2  # before each P-Net scale, before R-Net, before O-Net
+
+    def stop_at_rnet():
+        if len(calls) == levels:  # the call before R-Net
+            raise _Yield
+        calls.append(0)
+    calls.clear()
+    det.checkpoint = stop_at_rnet
+    with pytest.raises(_Yield):
+        det.detect(img, "RGB")
+    det.checkpoint = lambda: None
+    assert det.detect(img, "RGB") == want  # a stopped frame leaves nothing behind
