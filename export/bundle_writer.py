@@ -220,6 +220,7 @@ def _build_into(tmp: Path, opts: ExportOptions, progress: _Progress) -> Manifest
     from .fusion_export import text_int8_logit_gates, whole_forward_gates, export_fusion, keep_or_reject_int8
     from .text_export import export_text_encoder
     from .tokenizer_export import export_tokenizer, meld_texts, tokens_per_word
+    from .face_calibration import BN_NOTE, face_inputs, reestimate_batchnorm
     from .vision_export import export_face_encoder, export_mtcnn, real_face_inputs
 
     meld = resolve_meld_dir(opts)
@@ -252,10 +253,14 @@ def _build_into(tmp: Path, opts: ExportOptions, progress: _Progress) -> Manifest
     graphs: dict[str, GraphSpec] = dict(export_mtcnn(tmp, int8=opts.int8))
 
     progress.step("face encoder")
+    if not src.trained[ROLE_FACE]:  # random weights: real BatchNorm statistics, or it is degenerate
+        reestimate_batchnorm(model.vision_encoder, face_inputs("fit", face_cfg))
     faces = real_face_inputs(count=51, face=face_cfg)[:cfg.max_frames]  # 51 crops + 50 deltas, like real frames
     graphs[ROLE_FACE] = export_face_encoder(model.vision_encoder, tmp, int8=opts.int8, calib_faces=None,
                                             real_faces=None, trained=src.trained[ROLE_FACE],
                                             weights_source=src.weights_source[ROLE_FACE], face=face_cfg)
+    if not src.trained[ROLE_FACE]:
+        graphs[ROLE_FACE].notes = "; ".join(n for n in (graphs[ROLE_FACE].notes, BN_NOTE) if n)
 
     progress.step(f"fusion ({cfg.variant} variant, {src.padding} padding)")
     text_file = tmp / text_spec.files["fp32"].file

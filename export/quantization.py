@@ -36,7 +36,8 @@ class ArrayCalibrationReader(CalibrationDataReader):
 
 def quantize_static_qdq(fp32_path: Path, int8_path: Path, input_name: str,
                         calibration: Sequence[np.ndarray], *, per_channel: bool = True,
-                        preprocess: bool = True) -> Path:
+                        preprocess: bool = True, keep_fp32_prefixes: Sequence[str] = (),
+                        percentile: float | None = None) -> Path:
     """Write a static QDQ int8 copy of ``fp32_path`` calibrated (MinMax) on ``calibration``.
 
     ``calibration``: real inputs in the graph's own layout and normalisation (each one run).
@@ -55,15 +56,28 @@ def quantize_static_qdq(fp32_path: Path, int8_path: Path, input_name: str,
         if preprocess:
             source = Path(tmp) / "pre.onnx"
             quant_pre_process(str(fp32_path), str(source), skip_symbolic_shape=False)
+        exclude = _nodes_named(source, keep_fp32_prefixes) if keep_fp32_prefixes else None
         quantize_static(
             str(source), str(int8_path), ArrayCalibrationReader(input_name, calibration),
             quant_format=QuantFormat.QDQ, per_channel=per_channel,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-            calibrate_method=CalibrationMethod.MinMax,
-            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
+            calibrate_method=CalibrationMethod.MinMax if percentile is None else CalibrationMethod.Percentile,
+            nodes_to_exclude=exclude,
+            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True}
+            | ({} if percentile is None else {"CalibPercentile": percentile}))
     log.info("quantized %s -> %s (%.2f MB)", fp32_path.name, int8_path.name,
              int8_path.stat().st_size / 1e6)
     return int8_path
+
+
+def _nodes_named(path: Path, prefixes: Sequence[str]) -> list[str]:
+    import onnx
+
+    names = [n.name for n in onnx.load(str(path), load_external_data=False).graph.node
+             if n.name.startswith(tuple(prefixes))]
+    if not names:
+        raise ValueError(f"no node of {Path(path).name} starts with {list(prefixes)}")
+    return names
 
 
 def median_latency_ms(path: Path, feeds: dict[str, np.ndarray], threads: int,

@@ -22,6 +22,8 @@ import torch
 from ugotme.runtime.manifest import (ROLE_ONET, ROLE_PNET, ROLE_RNET, FacePreprocess, GateRecord, GraphSpec,
                                      graph_signature)
 
+from .face_calibration import describe as describe_faces
+from .face_calibration import face_inputs
 from .mtcnn_nets import ONet, PNet, RNet, load_mtcnn_nets, weights_source
 from .mtcnn_torch import CascadeTrace, TorchMTCNN
 from .onnx_io import ExportError, export_onnx, graph_file, max_abs_gate, require, run_onnx
@@ -296,6 +298,14 @@ def _keep_or_reject(spec: GraphSpec, bundle_dir: Path, rel: str, gates: list[Gat
 INT8_FACE_COSINE = 0.98  # face encoder int8: smallest cosine similarity to the fp32 embedding
 INT8_FACE_MAX_ABS = 0.05  # face encoder int8: largest embedding element deviation (unit vectors)
 INT8_FACE_REL = 0.15  # face encoder int8: deviation at most 15 % of the median distance between inputs
+# Recipes (in words, node-name prefixes kept float, activation percentile or None for MinMax),
+# tried in order, the first that passes is kept. On the random BN-re-estimated encoder only the
+# second passes: rounding of the stem's activations grows most through the network (figures per
+# recipe in docs/BENCHMARKS.md).
+FACE_INT8_RECIPES: tuple[tuple[str, tuple[str, ...], float | None], ...] = (
+    ("every convolution int8, MinMax ranges", (), None),
+    ("the six stem convolutions kept float, 99.999th-percentile ranges", ("/conv2d_",), 99.999),
+)
 
 
 def real_face_inputs(image: np.ndarray | None = None, *, count: int = 8, seed: int = 0,
@@ -341,14 +351,15 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
 
     model: (N, 3, 160, 160) float32 in [-2, 2], the bundle's channel order (faces or neutral deltas) -> (N, 512).
     calib_faces: real inputs for int8 calibration; real_faces: real inputs for the gates (keep
-    them disjoint from ``calib_faces``). None: crops and deltas of the astronaut photo as the
-    bundle's ``face`` preprocessing makes them (different jitter seeds for the two sets).
-    int8: static QDQ, kept only if, against fp32 on
-    ``real_faces``, cosine >= 0.98, max abs deviation <= 0.05 and the largest embedding
-    deviation is <= 15 % of the median distance between different inputs' embeddings (a
-    randomly initialised encoder maps all faces to nearly one vector, so int8 noise is as large
-    as the signal and int8 is rejected for it). measure_speed: put fp32/int8 latencies per
-    face (batch 1 and 8, 1 and 2 threads) into ``GraphSpec.notes``.
+    them disjoint from ``calib_faces``). None: the "fit" and "gate" sets of
+    ``face_calibration.face_inputs`` (different people) as the bundle's ``face`` preprocessing
+    makes them. int8: static QDQ, recipes of ``FACE_INT8_RECIPES`` in order, the first kept that,
+    against fp32 on ``real_faces``, has cosine >= 0.98, max abs deviation <= 0.05 and its largest
+    embedding deviation <= 15 % of the median distance between different inputs' embeddings (a
+    randomly initialised encoder without re-estimated BatchNorm statistics maps all faces to
+    nearly one vector, so int8 noise is as large as the signal and int8 is rejected for it).
+    measure_speed: put fp32/int8 latencies per face (batch 1 and 8, 1 and 2 threads) into
+    ``GraphSpec.notes``.
     """
     from ugotme.runtime.manifest import ROLE_FACE
 
@@ -358,10 +369,9 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
     model = model.eval()
     sig = graph_signature(ROLE_FACE)
     in_name = sig.inputs[0].name
-    detector = TorchMTCNN() if real_faces is None or (int8 and calib_faces is None) else None
+    real_desc = f"{len(real_faces)} given real face inputs" if real_faces is not None else describe_faces("gate")
     if real_faces is None:
-        real_faces = real_face_inputs(count=5, seed=seed + 1, detector=detector, face=face)
-    real_desc = f"{len(real_faces)} real face crops/deltas (astronaut photo)"
+        real_faces = face_inputs("gate", face, seed=seed)
     gen = torch.Generator().manual_seed(seed)
     example = torch.rand(2, 3, 160, 160, generator=gen) * 2 - 1
     rel = graph_name(ROLE_FACE, "fp32")
@@ -377,18 +387,24 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
                      trained=trained, weights_source=weights_source)
     if not int8:
         return spec
+    calib_desc = f"{len(calib_faces)} given real face inputs" if calib_faces is not None else describe_faces("fit")
     if calib_faces is None:
-        calib_faces = real_face_inputs(count=8, seed=seed + 2, detector=detector, face=face)
+        calib_faces = face_inputs("fit", face, seed=seed)
     rel8 = graph_name(ROLE_FACE, "int8")
-    path8 = quantize_static_qdq(path, bundle_dir / rel8, in_name, _chunks(calib_faces, 4))
-    spec.notes = (f"int8: static QDQ (U8S8, per-channel weights, MinMax) calibrated on "
-                  f"{len(calib_faces)} real face crops/deltas")
     e32 = session_outputs(path, {in_name: real_faces})[0]
-    e8 = session_outputs(path8, {in_name: real_faces})[0]
-    gates8 = [cosine_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_COSINE, real_desc),
-              max_abs_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_MAX_ABS, real_desc),
-              relative_deviation_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_REL, real_desc)]
-    _keep_or_reject(spec, bundle_dir, rel8, gates8)
+    calib = _chunks(calib_faces[:len(calib_faces) // 8 * 8] if len(calib_faces) >= 8 else calib_faces, 8)
+    for recipe, keep_fp32, percentile in FACE_INT8_RECIPES:  # the first that passes is kept
+        path8 = quantize_static_qdq(path, bundle_dir / rel8, in_name, calib,
+                                    keep_fp32_prefixes=keep_fp32, percentile=percentile)
+        e8 = session_outputs(path8, {in_name: real_faces})[0]
+        gates8 = [cosine_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_COSINE, real_desc),
+                  max_abs_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_MAX_ABS, real_desc),
+                  relative_deviation_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_REL, real_desc)]
+        spec.notes = (f"int8: static QDQ (U8S8, per-channel weights), {recipe}, calibrated on "
+                      f"{calib_desc}")
+        _keep_or_reject(spec, bundle_dir, rel8, gates8)
+        if "int8" in spec.files:
+            break
     if measure_speed:
         spec.notes += "; latency " + "; ".join(f"{k}: {v:.2f} ms/face" for k, v in face_encoder_latency(
             bundle_dir / rel, bundle_dir / rel8 if "int8" in spec.files else None,

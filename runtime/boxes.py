@@ -181,7 +181,8 @@ def area_resize_image(integral: np.ndarray, out_h: int, out_w: int) -> np.ndarra
     rows = integral[yhi] - integral[ylo]  # (out_h, W + 1, C) column-cumulative sums of the bands
     sums = np.take(rows, xhi, axis=1) - np.take(rows, xlo, axis=1)
     count = ((yhi - ylo)[:, None] * (xhi - xlo)[None, :]).astype(np.float32)
-    return sums.astype(np.float32) / count[:, :, None]
+    # int32 sums cast to float32 inside the division: the same values as astype then divide, one pass less
+    return np.divide(sums, count[:, :, None], dtype=np.float32)
 
 
 def area_resize_windows(integral: np.ndarray, windows: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
@@ -204,4 +205,4 @@ def area_resize_windows(integral: np.ndarray, windows: np.ndarray, out_h: int, o
     sums = np.take(flat, yhi + xhi, axis=0) - np.take(flat, ylo + xhi, axis=0)  # (N, out_h, out_w, C)
     sums -= np.take(flat, yhi + xlo, axis=0)
     sums += np.take(flat, ylo + xlo, axis=0)
-    return sums.astype(np.float32) / count[:, :, :, None]
+    return np.divide(sums, count[:, :, :, None], dtype=np.float32)
