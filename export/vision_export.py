@@ -306,6 +306,10 @@ FACE_INT8_RECIPES: tuple[tuple[str, tuple[str, ...], float | None], ...] = (
     ("every convolution int8, MinMax ranges", (), None),
     ("the six stem convolutions kept float, 99.999th-percentile ranges", ("/conv2d_",), 99.999),
 )
+# The percentile calibrator keeps every activation of every calibration input in memory: measured
+# peak RSS 2.7 GB with 48 faces (gate 0.129), 4.6 GB with 96 (0.119); the whole default export
+# peaked at 9.3 GB when it calibrated on all 200.
+PERCENTILE_CALIB_MAX = 96
 
 
 def real_face_inputs(image: np.ndarray | None = None, *, count: int = 8, seed: int = 0,
@@ -392,16 +396,20 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
         calib_faces = face_inputs("fit", face, seed=seed)
     rel8 = graph_name(ROLE_FACE, "int8")
     e32 = session_outputs(path, {in_name: real_faces})[0]
-    calib = _chunks(calib_faces[:len(calib_faces) // 8 * 8] if len(calib_faces) >= 8 else calib_faces, 8)
     for recipe, keep_fp32, percentile in FACE_INT8_RECIPES:  # the first that passes is kept
-        path8 = quantize_static_qdq(path, bundle_dir / rel8, in_name, calib,
+        calib = calib_faces
+        if percentile is not None and len(calib) > PERCENTILE_CALIB_MAX:  # it holds every activation
+            calib = calib[np.linspace(0, len(calib) - 1, PERCENTILE_CALIB_MAX).round().astype(int)]
+        if len(calib) >= 8:  # equal batches (the histogram calibrator needs one shape)
+            calib = calib[:len(calib) // 8 * 8]
+        path8 = quantize_static_qdq(path, bundle_dir / rel8, in_name, _chunks(calib, 8),
                                     keep_fp32_prefixes=keep_fp32, percentile=percentile)
         e8 = session_outputs(path8, {in_name: real_faces})[0]
         gates8 = [cosine_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_COSINE, real_desc),
                   max_abs_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_MAX_ABS, real_desc),
                   relative_deviation_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_REL, real_desc)]
         spec.notes = (f"int8: static QDQ (U8S8, per-channel weights), {recipe}, calibrated on "
-                      f"{calib_desc}")
+                      f"{len(calib)} inputs of {calib_desc}")
         _keep_or_reject(spec, bundle_dir, rel8, gates8)
         if "int8" in spec.files:
             break

@@ -48,6 +48,8 @@ def test_default_bundle_manifest(default_bundle):
         assert sorted(m.untrained_components) == ["face_encoder", "fusion"]
         assert "UNTRAINED" in m.description
     assert (m.fusion.variant, m.fusion.padding) == ("masked", "dynamic")
+    face = m.graphs["face_encoder"]
+    assert not face.trained and "BatchNorm running statistics re-estimated on real face crops" in face.notes
     assert m.fusion.agreement_gates and all(g.passed for g in m.fusion.agreement_gates)
     assert (m.text.pad_id, m.text.bos_id, m.text.eos_id, m.text.mask_token) == (0, 101, 102, "[MASK]")
     assert m.text.truncation_side == "left" and m.text.max_tokens == 256 and m.text.hidden_size == 384

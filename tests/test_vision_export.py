@@ -182,7 +182,8 @@ def test_face_encoder_export_gates_and_int8(face_bundle, face_inputs):
     assert spec.int8_status.startswith("rejected: ")
     assert "deviation_over_spread" in spec.int8_status and "cosine_min" not in spec.int8_status
     assert "int8" not in spec.files and not (folder / "face_encoder.int8.onnx").exists()
-    assert f"calibrated on {len(face_inputs['calib'])} given real face inputs" in spec.notes
+    n = len(face_inputs["calib"])
+    assert f"calibrated on {n} inputs of {n} given real face inputs" in spec.notes
 
 
 def test_relative_deviation_gate():
