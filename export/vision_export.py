@@ -306,9 +306,8 @@ FACE_INT8_RECIPES: tuple[tuple[str, tuple[str, ...], float | None], ...] = (
     ("every convolution int8, MinMax ranges", (), None),
     ("the six stem convolutions kept float, 99.999th-percentile ranges", ("/conv2d_",), 99.999),
 )
-# The percentile calibrator keeps every activation of every calibration input in memory: measured
-# peak RSS 2.7 GB with 48 faces (gate 0.129), 4.6 GB with 96 (0.119); the whole default export
-# peaked at 9.3 GB when it calibrated on all 200.
+# The percentile calibrator keeps every activation of every calibration input in memory, so it
+# sees at most this many (evenly spaced) inputs; memory and gate figures in docs/BENCHMARKS.md.
 PERCENTILE_CALIB_MAX = 96
 
 
