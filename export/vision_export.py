@@ -278,7 +278,8 @@ def _chunks(arr: np.ndarray, size: int) -> list[np.ndarray]:
     return [arr[i:i + size] for i in range(0, len(arr), size)]
 
 
-def _keep_or_reject(spec: GraphSpec, bundle_dir: Path, rel: str, gates: list[GateRecord]) -> None:
+def _keep_or_reject(spec: GraphSpec, bundle_dir: Path, rel: str, gates: list[GateRecord],
+                    last_try: bool = True) -> None:
     failed = [g for g in gates if not g.passed]
     for g in gates:
         log.info("gate %-6s %s int8: %s %s = %.4g (threshold %.4g)", "PASS" if g.passed else "FAIL",
@@ -287,7 +288,10 @@ def _keep_or_reject(spec: GraphSpec, bundle_dir: Path, rel: str, gates: list[Gat
         (Path(bundle_dir) / rel).unlink(missing_ok=True)
         spec.int8_status = "rejected: " + "; ".join(
             f"{g.name} {g.metric}={g.value:.4g} (threshold {g.threshold:.4g})" for g in failed)
-        log.warning("%s: int8 %s; serving fp32", rel, spec.int8_status)
+        if last_try:
+            log.warning("%s: int8 %s; serving fp32", rel, spec.int8_status)
+        else:
+            log.info("%s: int8 %s; trying the next recipe", rel, spec.int8_status)
         return
     spec.files["int8"] = graph_file(bundle_dir, rel, "int8", quantization="static-qdq", gates=gates)
     spec.int8_status = "kept"
@@ -395,7 +399,7 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
         calib_faces = face_inputs("fit", face, seed=seed)
     rel8 = graph_name(ROLE_FACE, "int8")
     e32 = session_outputs(path, {in_name: real_faces})[0]
-    for recipe, keep_fp32, percentile in FACE_INT8_RECIPES:  # the first that passes is kept
+    for k, (recipe, keep_fp32, percentile) in enumerate(FACE_INT8_RECIPES):  # the first that passes is kept
         calib = calib_faces
         if percentile is not None and len(calib) > PERCENTILE_CALIB_MAX:  # it holds every activation
             calib = calib[np.linspace(0, len(calib) - 1, PERCENTILE_CALIB_MAX).round().astype(int)]
@@ -409,7 +413,7 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
                   relative_deviation_gate("real: embeddings int8 vs fp32", e8, e32, INT8_FACE_REL, real_desc)]
         spec.notes = (f"int8: static QDQ (U8S8, per-channel weights), {recipe}, calibrated on "
                       f"{len(calib)} inputs of {calib_desc}")
-        _keep_or_reject(spec, bundle_dir, rel8, gates8)
+        _keep_or_reject(spec, bundle_dir, rel8, gates8, last_try=k == len(FACE_INT8_RECIPES) - 1)
         if "int8" in spec.files:
             break
     if measure_speed:
