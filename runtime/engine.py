@@ -255,7 +255,8 @@ class Engine:
         timings.total_ms = (time.perf_counter() - t0) * 1e3
         result = self._turns.result(turn_id, from_robot=False, notes=notes, timings=timings, answer=answer,
                                     face_frames=len(fused), frames_in_window=faces.frames_in_window,
-                                    frames_skipped=faces.frames_skipped, frames_failed=faces.frames_failed)
+                                    frames_skipped=faces.frames_skipped, frames_failed=faces.frames_failed,
+                                    faces_used=faces.used, window=(match.start, end))
         log.debug("turn %d: %s (%d faces, %.1f ms)", turn_id, answer.emotion, len(fused), timings.total_ms)
         return result
 

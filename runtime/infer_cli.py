@@ -15,7 +15,9 @@ import logging
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, TextIO
+from typing import Any, Iterator, Optional, TextIO
+
+from .feed import FeedItem, FrameInput, TurnInput, TurnOutcome, feed
 
 log = logging.getLogger(__name__)
 
@@ -55,12 +57,37 @@ def read_turns(path: Path) -> list[tuple[int, dict[str, Any]]]:
     return turns
 
 
+def video_items(cap: Any, fps: float, turns: list[tuple[int, dict[str, Any]]], raw: bool,
+                jpeg_quality: int) -> Iterator[FeedItem]:
+    """The video's frames (stamped i / fps) up to each turn's end, then the turn, in order of turn end."""
+    import cv2
+
+    frame_index = 0
+    exhausted = False
+    for n, item in turns:
+        end = float(item["end"])
+        while not exhausted and frame_index / fps <= end:
+            ok, frame = cap.read()
+            if not ok:
+                exhausted = True
+                break
+            ts = frame_index / fps
+            if raw:
+                yield FrameInput(frame, ts, frame_index, "bgr8", frame.shape[1], frame.shape[0])
+            else:
+                ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+                yield FrameInput(buf, ts, frame_index)
+            frame_index += 1
+        yield TurnInput(item["text"], item.get("start"), end, speaker=item.get("speaker"),
+                        from_robot=bool(item.get("from_robot", False)), duration=item.get("duration"),
+                        person_id=item.get("person_id"), tag=n)
+
+
 def run_infer(opts: InferOptions, out: Optional[TextIO] = None) -> int:
     """``out``: where the JSON lines go (None: sys.stdout at call time, not at import time)."""
     import cv2
 
     from .engine import Engine, EngineOptions
-    from .errors import UGotMeError
 
     out = out if out is not None else sys.stdout
     turns = read_turns(opts.turns)
@@ -69,41 +96,22 @@ def run_infer(opts: InferOptions, out: Optional[TextIO] = None) -> int:
         raise ValueError(f"{opts.video}: cannot open the video")
     fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
     width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-    raw = opts.frame_format == "bgr8"
     engine_opts = EngineOptions(precision=opts.precision, frame_selection=opts.frame_selection,
                                 worker=opts.worker, seed=opts.seed, detect_max_side=opts.detect_max_side,
                                 vision_stride="off",  # offline: every frame, whatever the host's speed
                                 neutral_anchor=opts.neutral_anchor,
                                 max_frame_bytes=max(width * height * 3, 1 << 20))
-    frame_index = 0
-    exhausted = False
+
+    def write(outcome: TurnOutcome) -> None:
+        record = (outcome.result.as_record() if outcome.result is not None
+                  else {"line": outcome.turn.tag, "error": outcome.error})
+        out.write(json.dumps(record) + "\n")
+        out.flush()
+
     with Engine.from_bundle(opts.bundle, engine_opts) as engine:
-        for n, item in turns:
-            end = float(item["end"])
-            while not exhausted and frame_index / fps <= end:
-                ok, frame = cap.read()
-                if not ok:
-                    exhausted = True
-                    break
-                ts = frame_index / fps
-                if raw:
-                    engine.push_frame(frame, ts, frame_index, fmt="bgr8", width=frame.shape[1],
-                                      height=frame.shape[0])
-                else:
-                    ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality])
-                    engine.push_frame(buf, ts, frame_index)
-                frame_index += 1
-            engine.wait_idle(timeout=600.0)  # offline: let the worker catch up, as a fast host would
-            try:
-                result = engine.on_turn(item["text"], item.get("start"), end, speaker=item.get("speaker"),
-                                        from_robot=bool(item.get("from_robot", False)),
-                                        duration=item.get("duration"), person_id=item.get("person_id"))
-                record: dict[str, Any] = result.as_record()
-            except UGotMeError as exc:
-                record = {"line": n, "error": str(exc)}
-            out.write(json.dumps(record) + "\n")
-            out.flush()
-        log.info("fed %d frames at %.2f fps; %s", frame_index, fps, engine.stats())
+        items = video_items(cap, fps, turns, opts.frame_format == "bgr8", opts.jpeg_quality)
+        frames = feed(engine, items, write)
+        log.info("fed %d frames at %.2f fps; %s", frames, fps, engine.stats())
     cap.release()
     return 0
 

@@ -29,6 +29,16 @@ class Detection:
     height: int
 
 
+@dataclass(frozen=True)
+class UsedFace:
+    """One face a turn selected from its window: the frame's stamp and seq, box and score."""
+
+    seq: int
+    timestamp: float  # the frame's stamp (frame clock, s)
+    box: tuple[float, float, float, float]  # x1, y1, x2, y2, full-frame pixels
+    score: float
+
+
 @dataclass
 class StageTimings:
     """Milliseconds spent per stage for one turn (turn path only unless named vision_*)."""
@@ -60,6 +70,8 @@ class TurnResult:
     timings: StageTimings = field(default_factory=StageTimings)
     notes: list[Note] = field(default_factory=list)  # fallbacks taken: codes (str(note): the words)
     frames_failed: int = 0  # window frames unusable: corrupt JPEG, overwritten before processing
+    faces_used: list[UsedFace] = field(default_factory=list)  # the speaker faces selected, in stamp order
+    window: Optional[tuple[float, float]] = None  # the frames' window (start, end) s; None: robot turns
 
     def as_record(self) -> dict[str, Any]:
         """Plain data (JSON-ready): the notes as text, their codes beside them in ``note_codes``."""

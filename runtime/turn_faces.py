@@ -21,6 +21,7 @@ import numpy as np
 from .active_speaker import SpeakerTrack
 from .frame_store import FrameStatus, FrameStore
 from .notes import Note, NoteCode
+from .results import UsedFace
 from .ring_buffer import FrameRef
 from .speculation import Speculation
 
@@ -81,6 +82,7 @@ class TurnFaces:
     notes: list[Note] = field(default_factory=list)
     frames_failed: int = 0  # undecodable, overwritten before processing, or uncroppable
     faces: int = -1  # usable speaker faces selected (= len(embeddings) when encoding)
+    used: list[UsedFace] = field(default_factory=list)  # those faces: stamp, seq, box, score
 
     def __post_init__(self) -> None:
         if self.faces < 0:
@@ -178,6 +180,16 @@ def _limit_faces(store: FrameStore, spec: Speculation, keep: list[tuple[FrameRef
     return [f for i, f in enumerate(keep) if i not in dropped]
 
 
+def _used(store: FrameStore, faces: list[tuple[FrameRef, int]]) -> list[UsedFace]:
+    """The selected faces as plain values (read now: the slots may be reused after the turn)."""
+    out = []
+    for ref, k in faces:
+        box = store.faces(ref)[k]
+        out.append(UsedFace(int(ref.seq), float(ref.timestamp), tuple(float(v) for v in box.box),  # type: ignore[arg-type]
+                            float(box.score)))
+    return out
+
+
 def turn_faces(store: FrameStore, spec: Speculation, refs: list[FrameRef], req: TurnFaceRequest) -> TurnFaces:
     """Face embeddings for the frames ``refs`` (one turn's window, sorted by timestamp).
 
@@ -189,9 +201,10 @@ def turn_faces(store: FrameStore, spec: Speculation, refs: list[FrameRef], req: 
     keep = [win.seq[i] for i in select_frames(len(win.seq), req.max_frames, req.selection)]
     empty = np.zeros((0, store.dim), np.float32)
     if not store.encode:  # detected and counted only: no crops re-taken, nothing encoded
-        usable_n = sum(1 for ref, k in keep if store.has_crop(ref, k) or store.croppable(ref, k))
+        usable = [(ref, k) for ref, k in keep if store.has_crop(ref, k) or store.croppable(ref, k)]
         return TurnFaces(empty, len(refs), len(win.seq), win.strided + len(win.seq) - len(keep), win.tail,
-                         0, 0, notes, win.failed + len(keep) - usable_n, faces=usable_n)
+                         0, 0, notes, win.failed + len(keep) - len(usable), faces=len(usable),
+                         used=_used(store, usable))
     keep = _limit_faces(store, spec, keep, req, notes)
     # crops of the window track's faces (the worker may have cropped another face)
     usable = [(ref, k) for ref, k in keep if store.has_crop(ref, k) or store.recrop(ref, k)]
@@ -214,7 +227,7 @@ def turn_faces(store: FrameStore, spec: Speculation, refs: list[FrameRef], req: 
         store.encode_slots([m[0] for m in missing], [m[1] for m in missing], neutral_face)  # type: ignore[arg-type]
     emb = np.stack([store.embedding(ref) for ref, _ in usable]).astype(np.float32, copy=False)
     return TurnFaces(emb, len(refs), len(win.seq), skipped, win.tail, len(missing),
-                     len(usable) - len(missing), notes, failed)
+                     len(usable) - len(missing), notes, failed, used=_used(store, usable))
 
 
 def face_notes(faces: TurnFaces, *, fused: bool, use_faces: str, encoder_trained: bool) -> list[Note]:

@@ -23,7 +23,7 @@ from .fusion import Fusion, pad_faces, softmax
 from .manifest import LABELS, ROLE_FUSION, ROLE_TEXT, Manifest
 from .notes import Note
 from .policy import ExpressionPolicy
-from .results import StageTimings, TurnResult
+from .results import StageTimings, TurnResult, UsedFace
 from .text import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch, render
 from .text_encoder import TextEncoder
 
@@ -122,7 +122,8 @@ class TurnPath:
 
     def result(self, turn_id: int, *, from_robot: bool, notes: list[Note], timings: StageTimings,
                answer: Optional[Answer] = None, face_frames: int = 0, frames_in_window: int = 0,
-               frames_skipped: int = 0, frames_failed: int = 0) -> TurnResult:
+               frames_skipped: int = 0, frames_failed: int = 0, faces_used: Optional[list[UsedFace]] = None,
+               window: Optional[tuple[float, float]] = None) -> TurnResult:
         """The TurnResult of a turn (robot turns: no answer)."""
         return TurnResult(
             turn_id=turn_id, emotion=answer.emotion if answer else None,
@@ -131,4 +132,4 @@ class TurnPath:
             face_frames=face_frames, frames_in_window=frames_in_window, frames_skipped=frames_skipped,
             from_robot=from_robot, bundle_version=self.bundle_version,
             untrained_components=list(self.manifest.untrained_components), timings=timings, notes=notes,
-            frames_failed=frames_failed)
+            frames_failed=frames_failed, faces_used=list(faces_used or ()), window=window)

@@ -7,12 +7,18 @@ import logging
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Optional
+
+from ugotme import __version__
 from ugotme.runtime.errors import UGotMeError
 from ugotme.runtime.jpeg import DEFAULT_MAX_PIXELS, MAX_SIDE
 from ugotme.runtime.ring_buffer import DEFAULT_MAX_FRAME_BYTES
 from ugotme.wire import protocol as P
 
+from . import record_cli
 from .compat import CLOCKS
+from .recorder import DEFAULT_MAX_GB, RecordOptions
+from .recording_format import FRAME_MODES
 from .server import (COMPAT_CHOICES, COMPAT_FRAME_PORT, COMPAT_TURN_PORT, DEFAULT_FRAME_PORT,
                      DEFAULT_TURN_PORT, Server, ServerOptions, run_until_signal)
 
@@ -28,11 +34,13 @@ class ServeOptions:
     precision: str = "auto"
     max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES  # one frame's payload (a ring slot)
     max_frame_pixels: int = DEFAULT_MAX_PIXELS  # one frame's size once decoded
+    record: Optional[RecordOptions] = None  # --record: sessions written there
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     _register_serve(sub)
     _register_keys(sub)
+    record_cli.register(sub)
 
 
 def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -66,6 +74,13 @@ def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") 
                         "decoding (a JPEG's from its header): bounds the memory one decode takes (x3 bytes)")
     p.add_argument("--frame-hwm", type=int, default=50,
                    help="frames queued at the receiver before the robot's sends are refused (counted)")
+    p.add_argument("--record", type=Path, metavar="DIR",
+                   help="record each dialogue session (turns, replies, faces used, frames) under DIR; it "
+                        "holds faces and speech: folders 0700, files 0600 (README: Session recording)")
+    p.add_argument("--record-frames", choices=FRAME_MODES, default="turns",
+                   help="frames kept with --record: all, only those inside a turn's window (turns), or none")
+    p.add_argument("--record-max-gb", type=float, default=DEFAULT_MAX_GB,
+                   help="recording size (this run) at which frames stop being kept; turns are still written")
     p.set_defaults(func=_serve)
 
 
@@ -74,7 +89,11 @@ def serve_options(args: argparse.Namespace) -> ServeOptions:
         raise ValueError("--compat humanoidvle needs --robot HOST")
     if args.max_frame_mb <= 0 or args.max_frame_pixels < 1:
         raise ValueError("--max-frame-mb and --max-frame-pixels must be positive")
-    return ServeOptions(bundle=args.bundle, precision=args.precision,
+    if not args.record_max_gb >= 0:
+        raise ValueError("--record-max-gb must be >= 0")
+    record = (RecordOptions(args.record, frames=args.record_frames, max_bytes=int(args.record_max_gb * 2**30))
+              if args.record is not None else None)
+    return ServeOptions(bundle=args.bundle, precision=args.precision, record=record,
                         max_frame_bytes=int(args.max_frame_mb * 2**20), max_frame_pixels=args.max_frame_pixels,
                         server=ServerOptions(
         host=args.host, frame_port=args.frame_port, turn_port=args.turn_port, compat=args.compat,
@@ -100,7 +119,8 @@ def _serve(args: argparse.Namespace) -> int:
         log.error("cannot open bundle %s: %s", opts.bundle, exc)
         return 2
     try:
-        server = Server(engine, opts.server).start()
+        observers = [_recorder(opts, engine)] if opts.record is not None else []
+        server = Server(engine, opts.server, observers=observers).start()
     except (UGotMeError, OSError) as exc:
         log.error("cannot start the server: %s", exc)
         engine.close()
@@ -109,6 +129,20 @@ def _serve(args: argparse.Namespace) -> int:
         return run_until_signal(server)
     finally:
         engine.close()
+
+
+def _recorder(opts: ServeOptions, engine: Any) -> Any:
+    """The SessionRecorder for ``opts.record``, told what session.json says about this server."""
+    import dataclasses
+
+    from .recorder import SessionRecorder, bundle_identity, engine_options_record
+
+    assert opts.record is not None
+    server = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(opts.server).items()}
+    meta = {"server": f"ugotme {__version__}", "bundle_dir": str(opts.bundle), "server_options": server,
+            "engine_options": engine_options_record(engine.options)}
+    m = engine.manifest
+    return SessionRecorder(opts.record, meta, bundle_identity(opts.bundle, m.bundle_name, m.bundle_version))
 
 
 def _register_keys(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:

@@ -88,6 +88,10 @@ class Server:
             raise ValueError(f"compat_clock {self.options.compat_clock!r} not in {CLOCKS}")
         self._mode: Mode = MODES[self.options.compat]
         self.stats = ServerStats()
+        for obs in observers:  # an observer with counters of its own (the recorder) reports them
+            report = getattr(obs, "recording_stats", None)
+            if report is not None:
+                self.stats.report_recording(report)
         self.frame_port: Optional[int] = None
         self.turn_port: Optional[int] = None
         self._context: Optional[zmq.Context] = None

@@ -7,7 +7,7 @@ import math
 import threading
 import time
 from collections import Counter, deque
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -43,6 +43,11 @@ class ServerStats:
         self.errors: Counter[str] = Counter()
         self._last_seq: dict[str, int] = {}
         self._latency: deque[float] = deque(maxlen=latency_window)
+        self._recording: Optional[Callable[[], dict[str, Any]]] = None
+
+    def report_recording(self, snapshot: Callable[[], dict[str, Any]]) -> None:
+        """Include ``snapshot()`` (the recorder's counters, which it owns) as ``recording``."""
+        self._recording = snapshot
 
     def frame(self, frame_id: str, seq: Optional[int]) -> None:
         """One frame accepted; ``seq`` None for streams without sequence numbers (compat mode)."""
@@ -81,8 +86,10 @@ class ServerStats:
     def snapshot(self, engine_stats: Any = None) -> dict[str, Any]:
         """All counters as plain values (the Stats message's fields, without ``id``)."""
         engine = _as_dict(engine_stats)
+        recording = self._recording() if self._recording is not None else None
         with self._lock:
             return {
+                "recording": recording,
                 "uptime_s": time.monotonic() - self._started,
                 "frames_received": self.frames_received,
                 "frames_dropped": self.frames_dropped,

@@ -312,6 +312,7 @@ class Stats(Message):
     errors: dict[str, int]
     latency_ms: dict[str, float]
     engine: dict[str, Any]
+    recording: Optional[dict[str, Any]] = None  # the session recorder's counters (serve --record); additive
 
 
 @dataclass
