@@ -14,7 +14,7 @@ from .results import TurnResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FrameInput", "TurnInput", "ResetInput", "TurnOutcome", "FeedItem", "feed"]
+__all__ = ["FrameInput", "TurnInput", "HintInput", "ResetInput", "TurnOutcome", "FeedItem", "feed"]
 
 
 @dataclass(frozen=True)
@@ -44,11 +44,19 @@ class TurnInput:
 
 
 @dataclass(frozen=True)
+class HintInput:
+    """The robot's utterance-start hint (``Engine.begin_utterance``)."""
+
+    start: float
+    person_id: Optional[str] = None
+
+
+@dataclass(frozen=True)
 class ResetInput:
     """A dialogue reset (a new session)."""
 
 
-FeedItem = Union[FrameInput, TurnInput, ResetInput]
+FeedItem = Union[FrameInput, TurnInput, HintInput, ResetInput]
 
 
 @dataclass(frozen=True)
@@ -61,9 +69,11 @@ class TurnOutcome:
 
 
 def feed(engine: Any, items: Iterable[FeedItem], on_turn: Callable[[TurnOutcome], None],
-         idle_timeout: float = 600.0) -> int:
+         idle_timeout: float = 600.0, pace: bool = False) -> int:
     """Feed ``items`` to ``engine`` in order; ``on_turn`` gets each turn's outcome as it is answered.
-    Returns the number of frames pushed. A refused frame is logged and skipped."""
+    ``pace``: wait for the worker after every frame and hint too, so a worker that strides under
+    load never sees a backlog (a live server that kept up). Returns the number of frames pushed.
+    A refused frame or hint is logged and skipped."""
     frames = 0
     for item in items:
         if isinstance(item, FrameInput):
@@ -73,6 +83,16 @@ def feed(engine: Any, items: Iterable[FeedItem], on_turn: Callable[[TurnOutcome]
                 log.warning("frame %d at %.3f s refused: %s", item.seq, item.timestamp, exc)
                 continue
             frames += 1
+            if pace:
+                engine.wait_idle(timeout=idle_timeout)
+        elif isinstance(item, HintInput):
+            try:
+                engine.begin_utterance(item.start, item.person_id)
+            except UGotMeError as exc:
+                log.warning("utterance start %.3f s refused: %s", item.start, exc)
+                continue
+            if pace:
+                engine.wait_idle(timeout=idle_timeout)
         elif isinstance(item, TurnInput):
             engine.wait_idle(timeout=idle_timeout)  # offline: the worker catches up first
             try:

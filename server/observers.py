@@ -23,7 +23,7 @@ from .engine_api import Buffer, EngineLike
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FrameReceived", "TurnAnswered", "DialogueReset", "Observer", "ObservedEngine"]
+__all__ = ["FrameReceived", "TurnAnswered", "DialogueReset", "UtteranceBegan", "Observer", "ObservedEngine"]
 
 
 @dataclass(frozen=True)
@@ -53,6 +53,16 @@ class TurnAnswered:
     result: TurnResult
     received_at: float  # time.time() when the engine was asked
     answered_at: float  # time.time() when it answered
+
+
+@dataclass(frozen=True)
+class UtteranceBegan:
+    """The robot's utterance-start hint, as the engine accepted it (told only to observers that
+    define ``on_utterance``: the recorder keeps it so a replay can re-send it)."""
+
+    start: float  # frame clock, s
+    person_id: Optional[str]
+    received_at: float  # time.time()
 
 
 @dataclass(frozen=True)
@@ -126,7 +136,12 @@ class ObservedEngine:
     def begin_utterance(self, start: float, person_id: Optional[str] = None) -> None:
         begin = getattr(self.engine, "begin_utterance", None)
         if begin is not None:  # optional for engines, as for the server
+            received = time.time()
             begin(start, person_id)
+            event = UtteranceBegan(start, person_id, received)
+            for obs in self._observers:
+                if hasattr(obs, "on_utterance"):  # optional: the Observer protocol does not require it
+                    self._call(obs, "on_utterance", event)
 
     def reset(self) -> None:
         self.engine.reset()

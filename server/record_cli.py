@@ -64,7 +64,8 @@ def print_replay(sessions: "list[SessionReplay]", summary: "ReplaySummary", out:
                       f"p(top) {_fmt(t.recorded_top)} {_fmt(t.top_delta, '+.4f')}, max|dp| "
                       f"{_fmt(t.max_abs_delta, '.2e')}, expression {t.recorded_expression} -> "
                       f"{t.replay_expression}, faces {t.faces_recorded} -> {t.faces_replayed}"
-                      f"{'' if t.faces_same else ' (other frames)'}\n")
+                      f"{'' if t.faces_same else ' (other frames)'}"
+                      f"{' (live bounded: ' + ', '.join(t.live_bounds) + ')' if t.live_bounds else ''}\n")
     d = dataclasses.asdict(summary)
     out.write("summary: " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
                                       for k, v in d.items()) + "\n")
@@ -96,7 +97,7 @@ def _prune(args: argparse.Namespace) -> int:
 def _replay(args: argparse.Namespace) -> int:
     from .replay import ReplayOptions
 
-    return run_replay(ReplayOptions(args.dir, args.bundle, precision=args.precision), args.json)
+    return run_replay(ReplayOptions(args.dir, args.bundle, vision=args.vision, precision=args.precision), args.json)
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -110,12 +111,16 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 
     p = sub.add_parser("replay", help="run recorded sessions through a bundle and compare with the recording",
                        description="Feeds each recorded session's frames (as received, with their stamps) "
-                                   "and turns into a fresh engine with the recorded options, the vision "
-                                   "worker off and nothing strided, and prints per turn what changed "
-                                   "(emotion, top probability, expression by emotion) and a summary.")
+                                   "and turns into a fresh engine with the recorded options, and prints per "
+                                   "turn what changed (emotion, top probability, expression by emotion, "
+                                   "the frames whose faces were used) and a summary.")
     p.add_argument("dir", type=Path, help="a session folder or a recording folder (serve --record DIR)")
     p.add_argument("--bundle", type=Path, required=True, help="bundle folder to replay through")
     p.add_argument("--json", type=Path, help="also write every turn's comparison and the summary here")
+    p.add_argument("--vision", choices=("live", "exact"), default="live",
+                   help="live: the vision worker as recorded, waited for after every frame (the live "
+                        "answers of a server that kept up, exactly with --record-frames all); exact: every "
+                        "window frame detected whole at its turn (no real-time bounds)")
     p.add_argument("--precision", choices=("auto", "fp32", "int8"),
                    help="override the recorded precision (default: as recorded)")
     p.set_defaults(func=_replay)

@@ -29,7 +29,7 @@ from typing import Any, Optional, Union
 
 from ugotme.runtime.vision_events import FrameVision
 
-from .observers import DialogueReset, FrameReceived, TurnAnswered
+from .observers import DialogueReset, FrameReceived, TurnAnswered, UtteranceBegan
 from .recording_format import FRAME_MODES, private_dir
 from .session_writer import SessionWriter, new_session_dir
 
@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 __all__ = ["RecordOptions", "SessionRecorder", "bundle_identity", "DEFAULT_MAX_GB"]
 
 DEFAULT_MAX_GB = 4.0
-Event = Union[FrameReceived, TurnAnswered, DialogueReset]
+Event = Union[FrameReceived, TurnAnswered, DialogueReset, UtteranceBegan]
 
 
 @dataclass(frozen=True)
@@ -123,6 +123,9 @@ class SessionRecorder:
     def on_reset(self, reset: DialogueReset) -> None:
         self._put(reset)
 
+    def on_utterance(self, hint: UtteranceBegan) -> None:
+        self._put(hint)
+
     def _put(self, event: Event) -> None:
         with self._cond:
             self._queue.append(event)
@@ -180,6 +183,9 @@ class SessionRecorder:
                 self._hold(event)
         elif isinstance(event, TurnAnswered):
             self._turn(event)
+        elif isinstance(event, UtteranceBegan):
+            self._counts["bytes_written"] += self._session().add_hint(
+                {"start": event.start, "person_id": event.person_id, "received_at": event.received_at})
         else:
             self._end_session("reset")
             self._session_start = event.at

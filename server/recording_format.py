@@ -5,7 +5,9 @@ tolerates a torn last line (a killed server stops mid-write).
 A session folder holds ``session.json`` (written at the start, replaced atomically at the end),
 ``turns.jsonl`` (one JSON object per turn, appended and flushed per turn), and, when frames are
 kept, ``frames.bin`` (the frame payloads exactly as received, back to back) with ``frames.idx``
-(one JSON line per frame: seq, stamp, fmt, width, height, offset, length, received_at).
+(one JSON line per frame: seq, stamp, fmt, width, height, offset, length, received_at), and
+``hints.jsonl`` (the robot's utterance-start hints: start, person_id, received_at), so a replay can
+feed the engine what the live one got, in the same order.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import Any, BinaryIO
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FORMAT_VERSION", "SESSION_FILE", "TURNS_FILE", "FRAMES_FILE", "INDEX_FILE", "FRAME_MODES",
+__all__ = ["FORMAT_VERSION", "SESSION_FILE", "TURNS_FILE", "FRAMES_FILE", "INDEX_FILE", "HINTS_FILE", "FRAME_MODES",
            "private_dir", "open_append", "write_private", "read_jsonl", "is_session"]
 
 FORMAT_VERSION = 1
@@ -26,6 +28,7 @@ SESSION_FILE = "session.json"
 TURNS_FILE = "turns.jsonl"
 FRAMES_FILE = "frames.bin"
 INDEX_FILE = "frames.idx"
+HINTS_FILE = "hints.jsonl"
 FRAME_MODES = ("all", "turns", "none")  # serve --record-frames
 DIR_MODE = 0o700
 FILE_MODE = 0o600

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Optional
 
-from .recording_format import FRAMES_FILE, INDEX_FILE, SESSION_FILE, TURNS_FILE, is_session, read_jsonl
+from .recording_format import (FRAMES_FILE, HINTS_FILE, INDEX_FILE, SESSION_FILE, TURNS_FILE, is_session,
+                               read_jsonl)
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +48,7 @@ class RecordedSession:
     meta: dict[str, Any]
     turns: list[dict[str, Any]]
     frames: list[RecordedFrame] = field(default_factory=list)
+    hints: list[dict[str, Any]] = field(default_factory=list)  # utterance starts: start, person_id, received_at
     torn: int = 0  # lines or frames dropped from torn tails
 
     def frame_bytes(self) -> Iterator[tuple[RecordedFrame, bytes]]:
@@ -89,7 +91,9 @@ def read_session(path: Path) -> RecordedSession:
             continue
         frames.append(frame)
     frames.sort(key=lambda f: f.received_at)  # "turns" mode writes a turn's frames when it is answered
-    return RecordedSession(path, meta if isinstance(meta, dict) else {}, turns, frames, torn + torn_idx)
+    hints, torn_hints = read_jsonl(path / HINTS_FILE)
+    return RecordedSession(path, meta if isinstance(meta, dict) else {}, turns, frames, hints,
+                           torn + torn_idx + torn_hints)
 
 
 def session_dirs(path: Path) -> list[Path]:

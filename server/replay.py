@@ -2,11 +2,19 @@
 
 Each session's frames (exactly as received, with their stamps) and turns go through
 ``runtime.feed.feed`` (the path `ugotme infer` uses) into a fresh Engine with the recorded engine
-options, except that the vision worker is off and nothing is strided: every turn's window is
-processed whole at the turn, which is what the live server did when it kept up. Where the live
-worker strided or bounded a turn's tail, the recorded faces (``faces_used``: frame stamps) and the
-replayed ones differ and the turn says so. Expressions are variants drawn by a seeded policy, so
-they are compared by the emotion they express (the exact variant is reported beside it).
+options and its utterance-start hints, in the order the live engine got them (by receipt time).
+Two ways to run the vision side (``vision``):
+
+* ``live`` (default): the worker on as recorded (its focus detection, striding and turn-end bounds)
+  and waited for after every frame and hint: the live answers, exactly, for a session recorded
+  with ``--record-frames all`` on a server that kept up with the camera (with ``turns`` the
+  frames between windows are missing, so the worker's focus regions and speculation may differ);
+* ``exact``: the worker off and nothing strided: every frame of a turn's window is detected whole
+  and encoded at the turn: what the bundle answers without any real-time bound.
+
+Every turn says whether the same frames' faces (``faces_used``, by stamp) entered both answers,
+which explains most differences. Expressions are variants drawn by a seeded policy, so they are
+compared by the emotion they express (the exact variant is reported beside it).
 """
 
 from __future__ import annotations
@@ -19,11 +27,14 @@ from typing import Any, Iterator, Optional
 
 import numpy as np
 
-from ugotme.runtime.feed import FeedItem, FrameInput, TurnInput, TurnOutcome, feed
+from ugotme.runtime.feed import FeedItem, FrameInput, HintInput, TurnInput, TurnOutcome, feed
 
 from .recording_reader import RecordedSession, read_session, session_dirs
 
 log = logging.getLogger(__name__)
+
+VISION_MODES = ("live", "exact")
+BOUND_NOTES = ("tail_frames_skipped", "tail_faces_limited")  # the live turn's real-time bounds
 
 __all__ = ["ReplayOptions", "TurnDiff", "ReplaySummary", "SessionReplay", "replay_sessions",
            "replay_engine_options", "session_items"]
@@ -38,8 +49,13 @@ class ReplayOptions:
 
     recording: Path
     bundle: Path
+    vision: str = "live"  # "live" | "exact" (the module docstring)
     precision: Optional[str] = None
     verify_hashes: bool = True
+
+    def __post_init__(self) -> None:
+        if self.vision not in VISION_MODES:
+            raise ValueError(f"vision {self.vision!r} not in {VISION_MODES}")
 
 
 @dataclass
@@ -63,6 +79,8 @@ class TurnDiff:
     faces_same: Optional[bool]  # the same frames' faces (by stamp) entered both answers
     recorded_ms: Optional[float]
     replay_ms: Optional[float]
+    live_bounds: list[str] = field(default_factory=list)  # BOUND_NOTES the live turn hit
+    box_delta_px: Optional[float] = None  # with faces_same: the largest box coordinate difference
     error: Optional[str] = None
 
     @property
@@ -93,29 +111,43 @@ class ReplaySummary:
     errors: int
 
 
-def replay_engine_options(meta: dict[str, Any], precision: Optional[str], verify_hashes: bool) -> Any:
-    """The recorded EngineOptions with the worker off and striding off (see the module docstring)."""
+def replay_engine_options(meta: dict[str, Any], vision: str, precision: Optional[str], verify_hashes: bool) -> Any:
+    """The recorded EngineOptions; ``exact``: with the worker and striding off (the module docstring)."""
     from ugotme.runtime.engine_options import EngineOptions
 
     known = {f.name for f in dataclasses.fields(EngineOptions)}
     recorded = {k: v for k, v in (meta.get("engine_options") or {}).items() if k in known}
     if recorded.get("policy_table") is not None:
         recorded["policy_table"] = Path(recorded["policy_table"])
-    recorded.update(worker=False, vision_stride="off", verify_hashes=verify_hashes)
+    recorded["verify_hashes"] = verify_hashes
+    if vision == "exact":
+        recorded.update(worker=False, vision_stride="off")
     if precision is not None:
         recorded["precision"] = precision
     return EngineOptions(**recorded)
 
 
 def session_items(session: RecordedSession) -> Iterator[FeedItem]:
-    """The session's frames and turns in the order the live engine got them (by receipt time)."""
+    """The session's frames, hints and turns in the order the live engine got them (receipt time;
+    a turn after the frames and hints received before it was asked)."""
     frames = session.frame_bytes()
+    hints = sorted(session.hints, key=lambda h: float(h.get("received_at", 0.0)))
     pending = next(frames, None)
+    h = 0
     for turn in session.turns:
-        while pending is not None and pending[0].received_at <= float(turn.get("received_at", 0.0)):
-            meta, data = pending
-            yield FrameInput(data, meta.stamp, meta.seq, meta.fmt, meta.width, meta.height)
-            pending = next(frames, None)
+        asked = float(turn.get("received_at", 0.0))
+        while True:
+            frame_at = pending[0].received_at if pending is not None else None
+            hint_at = float(hints[h].get("received_at", 0.0)) if h < len(hints) else None
+            if hint_at is not None and hint_at <= asked and (frame_at is None or hint_at <= frame_at):
+                yield HintInput(float(hints[h]["start"]), hints[h].get("person_id"))
+                h += 1
+            elif pending is not None and frame_at is not None and frame_at <= asked:
+                meta, data = pending
+                yield FrameInput(data, meta.stamp, meta.seq, meta.fmt, meta.width, meta.height)
+                pending = next(frames, None)
+            else:
+                break
         yield TurnInput(turn["text"], turn.get("start"), float(turn["end"]), speaker=turn.get("speaker"),
                         from_robot=bool(turn.get("from_robot")), duration=turn.get("duration"),
                         person_id=turn.get("person_id"), tag=turn)
@@ -141,7 +173,8 @@ def compare(recorded: dict[str, Any], outcome: TurnOutcome, table: dict[str, tup
                     replay_expression=result.expression if result else None, expression_agrees=None,
                     faces_recorded=len(rec_faces), faces_replayed=len(new_faces), faces_same=None,
                     recorded_ms=(rec.get("timings") or {}).get("total_ms"),
-                    replay_ms=result.timings.total_ms if result else None, error=outcome.error)
+                    replay_ms=result.timings.total_ms if result else None, error=outcome.error,
+                    live_bounds=[c for c in rec.get("note_codes") or [] if c in BOUND_NOTES])
     if result is None or diff.from_robot:
         return diff
     probs = rec.get("probabilities") or {}
@@ -152,6 +185,9 @@ def compare(recorded: dict[str, Any], outcome: TurnOutcome, table: dict[str, tup
         diff.max_abs_delta, diff.mean_abs_delta = max(gaps), float(np.mean(gaps))
     diff.expression_agrees = _family(table, diff.recorded_expression) == _family(table, diff.replay_expression)
     diff.faces_same = rec_faces == new_faces
+    if diff.faces_same and rec_faces:
+        diff.box_delta_px = max(abs(float(a) - float(b)) for f, g in zip(rec["faces_used"], result.faces_used)
+                                for a, b in zip(f["box"], g.box))
     return diff
 
 
@@ -165,13 +201,13 @@ def replay_sessions(opts: ReplayOptions) -> tuple[list[SessionReplay], ReplaySum
         session = read_session(path)
         replay = SessionReplay(str(path), torn=session.torn)
         by_turn: list[TurnDiff] = replay.turns
-        engine_opts = replay_engine_options(session.meta, opts.precision, opts.verify_hashes)
+        engine_opts = replay_engine_options(session.meta, opts.vision, opts.precision, opts.verify_hashes)
         table = load_table(engine_opts.policy_table) if engine_opts.policy_table else DEFAULT_EXPRESSIONS
         with Engine.from_bundle(opts.bundle, engine_opts) as engine:
             def keep(outcome: TurnOutcome, table: dict[str, tuple[str, ...]] = table) -> None:
                 by_turn.append(compare(outcome.turn.tag, outcome, table))
 
-            feed(engine, session_items(session), keep)
+            feed(engine, session_items(session), keep, pace=opts.vision == "live")
         out.append(replay)
     return out, summarise(out)
 

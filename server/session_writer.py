@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, BinaryIO, Optional
 
 from .observers import FrameReceived
-from .recording_format import (FORMAT_VERSION, FRAMES_FILE, INDEX_FILE, SESSION_FILE, TURNS_FILE,
+from .recording_format import (FORMAT_VERSION, FRAMES_FILE, HINTS_FILE, INDEX_FILE, SESSION_FILE, TURNS_FILE,
                                open_append, private_dir, write_private)
 
 log = logging.getLogger(__name__)
@@ -43,6 +43,7 @@ class SessionWriter:
         self._turns = open_append(path / TURNS_FILE)
         self._frames: Optional[BinaryIO] = None
         self._index: Optional[BinaryIO] = None
+        self._hints: Optional[BinaryIO] = None
         self._offset = 0
         self.turns = 0
         self.frames = 0
@@ -65,6 +66,15 @@ class SessionWriter:
         self.bytes_written += n
         return n
 
+    def add_hint(self, record: dict[str, Any]) -> int:
+        """Append one utterance-start hint line (flushed with the frames); returns the bytes written."""
+        if self._hints is None:
+            self._hints = open_append(self.path / HINTS_FILE)
+        line = json.dumps(record, allow_nan=False).encode("utf-8") + b"\n"
+        self._hints.write(line)
+        self.bytes_written += len(line)
+        return len(line)
+
     def add_turn(self, record: dict[str, Any]) -> int:
         """Append one turn line and flush every file (frames first); returns the bytes written."""
         line = json.dumps(record, allow_nan=False).encode("utf-8") + b"\n"
@@ -76,14 +86,15 @@ class SessionWriter:
         return len(line)
 
     def flush_frames(self) -> None:
-        if self._frames is not None and self._index is not None:
-            self._frames.flush()
-            self._index.flush()
+        """Hand the frames and hints written so far to the OS."""
+        for f in (self._frames, self._index, self._hints):
+            if f is not None:
+                f.flush()
 
     def close(self, ended_by: str) -> None:
         """Flush and close the files; session.json gets the stop time and why it ended."""
         self.flush_frames()
-        for f in (self._frames, self._index, self._turns):
+        for f in (self._frames, self._index, self._hints, self._turns):
             if f is not None:
                 f.close()
         self._meta.update(stopped_at=time.time(), ended_by=ended_by, turns=self.turns, frames=self.frames)
