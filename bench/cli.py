@@ -48,6 +48,7 @@ class BenchOptions:
     baseline_turns: Optional[int] = None
     exact_view: bool = False
     use_faces: str = "always"
+    record: Optional[str] = None  # also stream with the server recording (frames mode): a paired run
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -94,6 +95,10 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="the server's EngineOptions.use_faces (default always: the whole face path runs and "
                         "feeds the fusion even with an untrained face encoder, so the latency is the full "
                         "path's; auto answers untrained bundles from text alone)")
+    p.add_argument("--record", choices=["all", "turns", "none"], default=None,
+                   help="also run the end-to-end stream with the server recording its sessions "
+                        "(serve --record, --record-frames as given) into a temporary folder: rows "
+                        "labelled '(record MODE)' beside the unrecorded ones")
     p.add_argument("--meld-dir", type=Path, default=None,
                    help="MELD csv folder for real dialogue text (default $UGOTME_MELD_DIR or ../shared/data/meld)")
     p.add_argument("--server-log", type=Path, default=None, help="append the server process's log here")
@@ -111,7 +116,7 @@ def _run_cli(args: argparse.Namespace) -> int:
                             turn_seconds=args.turn_seconds, precision=args.precision,
                             meld_dir=args.meld_dir, server_log=args.server_log,
                             baseline_turns=args.baseline_turns, exact_view=args.exact_view,
-                            use_faces=args.use_faces,
+                            use_faces=args.use_faces, record=args.record,
                             extra_meta={"argv": list(sys.argv)})
     except ValueError as exc:
         log.error("%s", exc)
@@ -245,7 +250,31 @@ def _bench_bundle(bundle: Path, label: str, opts: BenchOptions, text: Any, stage
         stream_rows, raw = run_stream(bundle, label, text, stream_opts, opts.server_log)
         bundle_meta["stream"] = {k: v for k, v in raw.items() if k != "turns"}
         rows.extend(stream_rows)
+        if opts.record is not None:
+            rows.extend(_recorded_stream(bundle, label, opts, text, stream_opts, bundle_meta))
     _link_ratios(rows, set_ratio)
+    return rows
+
+
+def _recorded_stream(bundle: Path, label: str, opts: BenchOptions, text: Any, stream_opts: Any,
+                     bundle_meta: dict[str, Any]) -> list:
+    """The same stream with the server recording (``opts.record`` frames): the recording's cost."""
+    import dataclasses
+
+    from .report import value_row
+    from .streaming import run_stream
+
+    rec_label = f"{label} (record {opts.record})"
+    rows, raw = run_stream(bundle, rec_label, text, dataclasses.replace(stream_opts, record_frames=opts.record),
+                           opts.server_log)
+    bundle_meta["stream_recorded"] = {k: v for k, v in raw.items() if k != "turns"}
+    recording = (raw.get("server_stats_end") or {}).get("recording") or {}
+    wall = raw["streaming_with_turns"]["wall_s"]
+    rows.append(value_row("recording: bytes written (whole run)", "stream", recording.get("bytes_written", 0) / 2**20,
+                          "MB", rec_label, f"frames kept {recording.get('frames_written', 0)}, turns "
+                          f"{recording.get('turns_written', 0)}, queue drops {recording.get('queue_dropped', 0)}, "
+                          f"write errors {recording.get('write_errors', 0)}; timed phase {wall:.0f} s",
+                          **{k: v for k, v in recording.items() if isinstance(v, (int, float))}))
     return rows
 
 

@@ -28,6 +28,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--use-faces", default="always", choices=["auto", "always", "never"],
                         help="EngineOptions.use_faces; 'always' so untrained bundles still run the whole "
                              "face path into the fusion (latency work)")
+    parser.add_argument("--record", type=Path, default=None, help="record the sessions here (serve --record)")
+    parser.add_argument("--record-frames", default="turns", choices=["all", "turns", "none"])
     parser.add_argument("--log-level", default="WARNING")
     args = parser.parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
@@ -42,7 +44,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                                            turn_threads=args.turn_threads,
                                                            vision_threads=args.vision_threads,
                                                            use_faces=args.use_faces))
-    server = Server(engine, ServerOptions(host="127.0.0.1", frame_port=0, turn_port=0)).start()
+    server_options = ServerOptions(host="127.0.0.1", frame_port=0, turn_port=0)
+    observers = []
+    if args.record is not None:
+        from ugotme.server.recorder import RecordOptions, recorder_for
+
+        observers.append(recorder_for(engine, args.bundle, RecordOptions(args.record, frames=args.record_frames),
+                                      server_options))
+    server = Server(engine, server_options, observers=observers).start()
     try:
         threads = {t.name: t.native_id for t in threading.enumerate() if t.native_id is not None}
         print(json.dumps({"frame_port": server.frame_port, "turn_port": server.turn_port,

@@ -61,15 +61,19 @@ class StreamOptions:
     use_faces: str = "always"  # EngineOptions.use_faces of the server: the face path runs even untrained
     start_timeout_s: float = 600.0
     turn_timeout_s: float = 60.0
+    record_frames: Optional[str] = None  # the server records its sessions (serve --record-frames); None: off
 
 
 class ServerProcess:
     """``python -m ugotme.bench.server_process`` as a child process (see the module docstring)."""
 
     def __init__(self, bundle: Path, precision: str, log_file: Optional[Path] = None,
-                 start_timeout_s: float = 600.0, use_faces: str = "always") -> None:
+                 start_timeout_s: float = 600.0, use_faces: str = "always",
+                 record: Optional[tuple[Path, str]] = None) -> None:
         cmd = [sys.executable, "-m", "ugotme.bench.server_process", str(bundle), "--precision", precision,
                "--use-faces", use_faces]
+        if record is not None:  # (folder, frames mode)
+            cmd += ["--record", str(record[0]), "--record-frames", record[1]]
         self._own_log = log_file is None
         if log_file is None:
             fd, name = tempfile.mkstemp(prefix="ugotme-bench-server-", suffix=".log")
@@ -211,60 +215,69 @@ def _shares(a: _CpuSnap, b: _CpuSnap, tids: dict[str, int]) -> dict[str, float]:
 def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOptions,
                log_file: Optional[Path] = None) -> tuple[list[Row], dict[str, Any]]:
     """Start the server on ``bundle``, stream, send turns; returns rows and the raw figures."""
-    import psutil
-
-    from ugotme.robot_client.link import LinkOptions, NativeLink
-
     frames = jpeg_frames(options.width, options.height, options.distinct_frames)
     size = f"{options.width}x{options.height}"
     raw: dict[str, Any] = {"bundle": str(bundle), "precision": options.precision,
                            "use_faces": options.use_faces, "frame_size": size,
                            "fps": options.fps, "turn_seconds": options.turn_seconds,
-                           "jpeg_bytes_mean": sum(map(len, frames)) / len(frames)}
-    rows: list[Row] = []
+                           "jpeg_bytes_mean": sum(map(len, frames)) / len(frames),
+                           "record_frames": options.record_frames}
     t_start = time.monotonic()
-    with ServerProcess(bundle, options.precision, log_file, options.start_timeout_s, options.use_faces) as server:
-        raw["server_start_s"] = time.monotonic() - t_start
-        raw["rss_after_start_mb"] = rss_mb(server.pid)
-        proc = psutil.Process(server.pid)
-        tids = {k: v for k, v in server.threads.items() if k in ("ugotme-vision", "ugotme-frames")}
-        link = NativeLink(LinkOptions(frame_port=int(server.info["frame_port"]),
-                                      turn_port=int(server.info["turn_port"]),
-                                      timeout_s=options.turn_timeout_s))
-        streamer = _Streamer(link, frames, options.fps, options.width, options.height)
-        try:
-            info = link.describe(timeout_s=30)
-            raw["server_bundle_version"] = info.bundle_version
-            streamer.start()
-            time.sleep(min(2.0, options.idle_seconds))  # let the worker reach steady state
-            a = _cpu_snap(proc, link)
-            time.sleep(options.idle_seconds)
-            b = _cpu_snap(proc, link)
-            raw["idle_streaming"] = _shares(a, b, tids)
+    # a recording server writes into a temporary folder, removed after the run
+    with tempfile.TemporaryDirectory(prefix="ugotme-bench-record-") as record_dir:
+        record = (Path(record_dir), options.record_frames) if options.record_frames else None
+        with ServerProcess(bundle, options.precision, log_file, options.start_timeout_s, options.use_faces,
+                           record) as server:
+            raw["server_start_s"] = time.monotonic() - t_start
+            _stream_phases(server, frames, text, options, raw)
+    return _rows(label, size, raw, options), raw
 
-            turns = _TurnDriver(link, text, options)
-            turns.run(options.warmup_turns, record=False)
-            a = _cpu_snap(proc, link)
-            turns.run(options.turns, record=True, server=server)
-            b = _cpu_snap(proc, link)
-            raw["streaming_with_turns"] = _shares(a, b, tids)
-            raw["rss_after_turns_mb"] = rss_mb(server.pid)
-            if options.soak_minutes > 0:
-                raw["soak"] = turns.soak(options.soak_minutes * 60.0, server, options.rss_every_s)
-            raw["peak_rss_mb"] = peak_rss_mb(server.pid)
-            raw["largest_mappings"] = largest_mappings(server.pid)
-            raw["rss_end_mb"] = rss_mb(server.pid)
-            raw["client"] = {"frames_sent": streamer.sent, "frames_refused": streamer.refused,
-                             "schedule_slips": streamer.late}
-            raw["turns"] = turns.records
-            raw["server_stats_end"] = _plain(link.stats())
-        finally:
-            streamer.stop()
-            link.close()
-        if not server.alive():
-            raise StreamError(f"the server process died during the run; its log:\n{server.log_tail()}")
-    rows.extend(_rows(label, size, raw, options))
-    return rows, raw
+
+def _stream_phases(server: ServerProcess, frames: list[bytes], text: DialogueText, options: StreamOptions,
+                   raw: dict[str, Any]) -> None:
+    """Idle streaming, warm-up and timed turns (and the soak) against a started server, into ``raw``."""
+    import psutil
+
+    from ugotme.robot_client.link import LinkOptions, NativeLink
+
+    raw["rss_after_start_mb"] = rss_mb(server.pid)
+    proc = psutil.Process(server.pid)
+    tids = {k: v for k, v in server.threads.items() if k in ("ugotme-vision", "ugotme-frames")}
+    link = NativeLink(LinkOptions(frame_port=int(server.info["frame_port"]),
+                                  turn_port=int(server.info["turn_port"]),
+                                  timeout_s=options.turn_timeout_s))
+    streamer = _Streamer(link, frames, options.fps, options.width, options.height)
+    try:
+        info = link.describe(timeout_s=30)
+        raw["server_bundle_version"] = info.bundle_version
+        streamer.start()
+        time.sleep(min(2.0, options.idle_seconds))  # let the worker reach steady state
+        a = _cpu_snap(proc, link)
+        time.sleep(options.idle_seconds)
+        b = _cpu_snap(proc, link)
+        raw["idle_streaming"] = _shares(a, b, tids)
+
+        turns = _TurnDriver(link, text, options)
+        turns.run(options.warmup_turns, record=False)
+        a = _cpu_snap(proc, link)
+        turns.run(options.turns, record=True, server=server)
+        b = _cpu_snap(proc, link)
+        raw["streaming_with_turns"] = _shares(a, b, tids)
+        raw["rss_after_turns_mb"] = rss_mb(server.pid)
+        if options.soak_minutes > 0:
+            raw["soak"] = turns.soak(options.soak_minutes * 60.0, server, options.rss_every_s)
+        raw["peak_rss_mb"] = peak_rss_mb(server.pid)
+        raw["largest_mappings"] = largest_mappings(server.pid)
+        raw["rss_end_mb"] = rss_mb(server.pid)
+        raw["client"] = {"frames_sent": streamer.sent, "frames_refused": streamer.refused,
+                         "schedule_slips": streamer.late}
+        raw["turns"] = turns.records
+        raw["server_stats_end"] = _plain(link.stats())
+    finally:
+        streamer.stop()
+        link.close()
+    if not server.alive():
+        raise StreamError(f"the server process died during the run; its log:\n{server.log_tail()}")
 
 
 def _plain(msg: Any) -> dict[str, Any]:

@@ -9,7 +9,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
-from ugotme import __version__
 from ugotme.runtime.errors import UGotMeError
 from ugotme.runtime.jpeg import DEFAULT_MAX_PIXELS, MAX_SIDE
 from ugotme.runtime.ring_buffer import DEFAULT_MAX_FRAME_BYTES
@@ -132,17 +131,12 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _recorder(opts: ServeOptions, engine: Any) -> Any:
-    """The SessionRecorder for ``opts.record``, told what session.json says about this server."""
-    import dataclasses
+    """The SessionRecorder for ``opts.record``."""
+    from .recorder import recorder_for
 
-    from .recorder import SessionRecorder, bundle_identity, engine_options_record
-
-    assert opts.record is not None
-    server = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(opts.server).items()}
-    meta = {"server": f"ugotme {__version__}", "bundle_dir": str(opts.bundle), "server_options": server,
-            "engine_options": engine_options_record(engine.options)}
-    m = engine.manifest
-    return SessionRecorder(opts.record, meta, bundle_identity(opts.bundle, m.bundle_name, m.bundle_version))
+    if opts.record is None:
+        raise ValueError("no --record folder")
+    return recorder_for(engine, opts.bundle, opts.record, opts.server)
 
 
 def _register_keys(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:

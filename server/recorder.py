@@ -35,7 +35,7 @@ from .session_writer import SessionWriter, new_session_dir
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RecordOptions", "SessionRecorder", "bundle_identity", "DEFAULT_MAX_GB"]
+__all__ = ["RecordOptions", "SessionRecorder", "bundle_identity", "recorder_for", "DEFAULT_MAX_GB"]
 
 DEFAULT_MAX_GB = 4.0
 Event = Union[FrameReceived, TurnAnswered, DialogueReset, UtteranceBegan]
@@ -259,3 +259,14 @@ def engine_options_record(options: object) -> dict[str, Any]:
     for k, v in dataclasses.asdict(options).items():  # type: ignore[call-overload]
         out[k] = str(v) if isinstance(v, Path) else v
     return out
+
+
+def recorder_for(engine: Any, bundle_dir: Path, options: RecordOptions, server_options: object) -> SessionRecorder:
+    """A SessionRecorder whose session.json names this server, its options and the engine's bundle."""
+    from ugotme import __version__
+
+    m = engine.manifest
+    meta = {"server": f"ugotme {__version__}", "bundle_dir": str(bundle_dir),
+            "server_options": engine_options_record(server_options),
+            "engine_options": engine_options_record(engine.options)}
+    return SessionRecorder(options, meta, bundle_identity(bundle_dir, m.bundle_name, m.bundle_version))

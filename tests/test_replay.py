@@ -93,7 +93,6 @@ def test_replay_through_the_same_bundle_gives_the_recorded_answers(
         assert diff.box_delta_px == 0.0 and diff.expression_agrees and not diff.changed
         assert diff.max_abs_delta is not None and diff.max_abs_delta < 1e-6, diff.max_abs_delta
     assert summary.emotion_agreement == 1.0 and summary.faces_same == len(TURNS) and summary.errors == 0
-    print(f"replay determinism (live): max |delta p| = {summary.max_abs_delta_p:.3g}")  # shown with -s
 
     out = tmp_path / "replay.json"
     assert main(["replay", str(root), "--bundle", str(bundles[0]), "--json", str(out)]) == 0
@@ -101,6 +100,8 @@ def test_replay_through_the_same_bundle_gives_the_recorded_answers(
     assert text.count(" same ") == len(TURNS) and "CHANGED" not in text and "summary: human_turns=3" in text
     doc = json.loads(out.read_text())
     assert doc["summary"]["faces_same"] == len(TURNS) and len(doc["sessions"][0]["turns"]) == len(TURNS)
+    with capsys.disabled():
+        print(f"\nreplay determinism (live): max |delta p| = {summary.max_abs_delta_p:.3g}")
 
 
 def test_exact_replay_uses_every_window_face_and_says_why_it_differs(
