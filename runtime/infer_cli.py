@@ -3,7 +3,8 @@
 The turns file holds JSON lines ``{"text": ..., "start": s, "end": s, "speaker"?: ..., "from_robot"?:
 bool, "person_id"?: ...}`` with times in seconds of the video's clock (frame i is at i / fps). Frames
 are fed in order (JPEG-encoded as the robot's camera sends them, or raw bgr8), and each turn is
-answered once every frame up to its end has been fed, in order of turn end. One JSON line per turn
+answered once every frame up to its end has been fed, in order of turn end (``feed.feed``: the
+input path `ugotme replay` shares). One JSON line per turn
 is printed to stdout: the TurnResult as a dict (an invalid turn prints ``{"line": n, "error": ...}``).
 """
 

@@ -96,3 +96,21 @@ def test_quick_bench_writes_json_and_plot(face_stub, tmp_path, capsys):
     assert rows["server peak RSS"]["value"] > 10  # MB: a live server process was measured
     assert rows["streaming only: frames decoded per s"]["value"] > 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_bench_stream_with_record_adds_paired_rows(face_stub, tmp_path):
+    from ugotme.cli import main
+
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--bundle", str(face_stub), "--quick", "--parts", "stream", "--turn-seconds", "1",
+                 "--turns", "2", "--record", "turns", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    (label,) = data["bundles"]
+    plain = {r["name"] for r in data["rows"] if r["bundle"] == label}
+    recorded = {r["name"]: r for r in data["rows"] if r["bundle"] == f"{label} (record turns)"}
+    assert {n for n in STREAM_ROWS} <= plain and {n for n in STREAM_ROWS} <= set(recorded)
+    written = recorded["recording: bytes written (whole run)"]
+    assert written["value"] > 0 and written["extra"]["turns_written"] >= 2
+    stream = data["bundles"][label]["stream_recorded"]
+    assert stream["record_frames"] == "turns" and stream["server_stats_end"]["recording"]["frames_written"] > 0

@@ -236,3 +236,51 @@ def test_record_prune_drops_frames_and_keeps_turns(tmp_path: Path, jpegs: list[b
         got = read_session(path)
         assert got.frames == [] and [t["text"] for t in got.turns] == ["kept"]
     assert main(["record-prune", str(tmp_path / "none"), "--keep-turns-only"]) == 2
+
+
+class _NoHints:
+    """An observer without on_utterance (the optional method): it must not be dropped for that."""
+
+    def __init__(self) -> None:
+        self.frames = 0
+
+    def on_frame(self, frame: FrameReceived) -> None:
+        self.frames += 1
+
+    def on_vision(self, vision: object) -> None:
+        pass
+
+    def on_turn(self, turn: TurnAnswered) -> None:
+        pass
+
+    def on_reset(self, reset: DialogueReset) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def test_utterance_hints_are_recorded_for_observers_that_want_them(tmp_path: Path, stub_bundle: Path,
+                                                                   jpegs: list[bytes]) -> None:
+    from ugotme.runtime.engine import Engine
+
+    other = _NoHints()
+    with Engine.from_bundle(stub_bundle) as engine:
+        rec = SessionRecorder(RecordOptions(tmp_path, frames="all"), {}, BUNDLE)
+        srv = Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20), observers=[other, rec]).start()
+        link = link_to(srv)
+        try:
+            link.utterance_start(5.0, person_id="ann")
+            for i in range(3):
+                assert push(link, jpegs[i], 5.0 + i * 0.04)
+            link.turn("hello", end=5.1, start=5.0)
+            assert wait_for(lambda: link.stats().recording["turns_written"] == 1)
+        finally:
+            link.close()
+            srv.stop()
+    assert other.frames == 3  # still told of every frame
+    (session,) = session_dirs(tmp_path)
+    got = read_session(session)
+    assert [(h["start"], h["person_id"]) for h in got.hints] == [(5.0, "ann")]
+    assert got.hints[0]["received_at"] <= got.turns[0]["received_at"]
+    assert _mode(session / "hints.jsonl") == 0o600
