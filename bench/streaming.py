@@ -242,7 +242,7 @@ def _stream_phases(server: ServerProcess, frames: list[bytes], text: DialogueTex
 
     raw["rss_after_start_mb"] = rss_mb(server.pid)
     proc = psutil.Process(server.pid)
-    tids = {k: v for k, v in server.threads.items() if k in ("ugotme-vision", "ugotme-frames")}
+    tids = {k: v for k, v in server.threads.items() if k in ("ugotme-vision", "ugotme-frames", "ugotme-recorder")}
     link = NativeLink(LinkOptions(frame_port=int(server.info["frame_port"]),
                                   turn_port=int(server.info["turn_port"]),
                                   timeout_s=options.turn_timeout_s))
@@ -364,7 +364,9 @@ def _rows(label: str, size: str, raw: dict[str, Any], options: StreamOptions) ->
                               f"over {s['wall_s']:.0f} s", **s))
         rows.append(value_row(f"{name}: server CPU", "stream", s["server_process_cores"], "cores", label,
                               f"vision worker thread {s.get('thread ugotme-vision cores', float('nan')):.2f} cores, "
-                              f"frame receiver {s.get('thread ugotme-frames cores', float('nan')):.2f}"))
+                              f"frame receiver {s.get('thread ugotme-frames cores', float('nan')):.2f}"
+                              + (f", recorder {s['thread ugotme-recorder cores']:.3f}"
+                                 if "thread ugotme-recorder cores" in s else "")))
     big = raw.get("largest_mappings") or [{}]
     top = (f"; largest mapping {big[0].get('size_mb', 0):.0f} MB {big[0].get('path') or 'anonymous'} with "
            f"{big[0].get('rss_mb', 0):.0f} MB resident" if big[0] else "")

@@ -1,11 +1,13 @@
 """What the server tells its observers (the session recorder, the operator view): each frame as
-received, each turn as answered, each dialogue reset, and (from the engine's vision worker) each
-processed frame's faces.
+received, each turn as answered, each dialogue reset, (from the engine's vision worker) each
+processed frame's faces, and, to observers that define the optional ``on_utterance``, each
+utterance-start hint the engine accepted.
 
 ``ObservedEngine`` wraps the served engine and reports through it, so the wire modes and the
 engine know nothing of observers. Every call comes from a server thread that must not wait
-(frames: the frame receiver; turns and resets: the turn worker, before the reply is sent; vision:
-the engine's worker), so an observer only queues the value and does its work on its own thread.
+(frames: the frame receiver; turns and resets: the turn worker, before the reply is sent; hints:
+the router thread; vision: the engine's worker), so an observer only queues the value and does
+its work on its own thread.
 An observer that raises is logged and dropped; the server goes on.
 """
 
@@ -84,7 +86,9 @@ class Observer(Protocol):
     def on_reset(self, reset: DialogueReset) -> None: ...
 
     def close(self) -> None:
-        """The server stopped: finish the queued work (called once, after the last event)."""
+        """The server stopped: finish the queued work (called once, after the last event).
+
+        Optional, not part of the protocol: ``on_utterance(UtteranceBegan)``, called when defined."""
 
 
 class ObservedEngine:

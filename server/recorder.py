@@ -93,7 +93,7 @@ class SessionRecorder:
         self._session_start = time.time()
         self._recent: deque[FrameReceived] = deque()  # "turns": frames not yet decided
         self._recent_bytes = 0
-        self._kept: set[tuple[int, float]] = set()  # (seq, stamp) of frames written this session
+        self._kept: set[tuple[int, float]] = set()  # ("turns") held frames already written this session
         self._counts = {"turns_written": 0, "frames_written": 0, "frames_not_kept": 0, "queue_dropped": 0,
                         "bytes_written": 0, "write_errors": 0}
         self.frames_capped = False
@@ -162,7 +162,7 @@ class SessionRecorder:
             for event in batch:
                 try:
                     self._handle(event)
-                except (OSError, ValueError):
+                except Exception:  # the thread must outlive any one event (the server goes on)
                     self._counts["write_errors"] += 1
                     log.exception("recording: writing %s failed", type(event).__name__)
             if self._writer is not None:
@@ -211,17 +211,20 @@ class SessionRecorder:
         self._recent.append(frame)
         self._recent_bytes += len(frame.data)
         while self._recent and (len(self._recent) > opt.buffer_frames or self._recent_bytes > opt.buffer_bytes):
-            self._recent_bytes -= len(self._recent.popleft().data)
+            gone = self._recent.popleft()
+            self._recent_bytes -= len(gone.data)
+            self._kept.discard((gone.seq, gone.timestamp))  # bounded: only held frames are remembered
 
     def _keep(self, frame: FrameReceived) -> None:
         if self._over_cap():
             self._counts["frames_not_kept"] += 1
             return
         writer = self._session()
-        key = (frame.seq, frame.timestamp)
-        if key in self._kept:
-            return
-        self._kept.add(key)
+        if self.options.frames == "turns":  # overlapping windows keep a frame once per session
+            key = (frame.seq, frame.timestamp)
+            if key in self._kept:
+                return
+            self._kept.add(key)
         self._counts["bytes_written"] += writer.add_frame(frame)
         self._counts["frames_written"] += 1
 

@@ -9,12 +9,13 @@ from __future__ import annotations
 import json
 import logging
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Optional
 
 from .recording_format import (FRAMES_FILE, HINTS_FILE, INDEX_FILE, SESSION_FILE, TURNS_FILE, is_session,
-                               read_jsonl)
+                               read_jsonl, write_private)
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +110,18 @@ def session_dirs(path: Path) -> list[Path]:
     return found
 
 
+def _mark_pruned(session: Path) -> None:
+    """session.json says when its frames were dropped (a replay then answers from text alone)."""
+    meta_path = session / SESSION_FILE
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return
+    if isinstance(meta, dict):
+        meta["frames_pruned_at"] = time.time()
+        write_private(meta_path, meta)
+
+
 def prune_frames(path: Path) -> list[Path]:
     """Delete the frames (frames.bin, frames.idx) of the session ``path`` or of every session under
     it; turns and session.json stay. Returns the sessions pruned."""
@@ -122,6 +135,7 @@ def prune_frames(path: Path) -> list[Path]:
             except FileNotFoundError:
                 pass
         if removed:
+            _mark_pruned(session)
             pruned.append(session)
             log.info("pruned the frames of %s", session)
     return pruned

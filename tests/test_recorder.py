@@ -235,6 +235,7 @@ def test_record_prune_drops_frames_and_keeps_turns(tmp_path: Path, jpegs: list[b
     for path in (one, two):
         got = read_session(path)
         assert got.frames == [] and [t["text"] for t in got.turns] == ["kept"]
+        assert got.meta["frames_pruned_at"] > 0 and _mode(path / SESSION_FILE) == 0o600
     assert main(["record-prune", str(tmp_path / "none"), "--keep-turns-only"]) == 2
 
 
