@@ -285,3 +285,46 @@ def test_utterance_hints_are_recorded_for_observers_that_want_them(tmp_path: Pat
     assert [(h["start"], h["person_id"]) for h in got.hints] == [(5.0, "ann")]
     assert got.hints[0]["received_at"] <= got.turns[0]["received_at"]
     assert _mode(session / "hints.jsonl") == 0o600
+
+
+def test_writes_happen_on_the_recorder_thread_only(tmp_path: Path, jpegs: list[bytes],
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    import threading
+
+    from ugotme.server.session_writer import SessionWriter
+
+    writers: list[str] = []
+    for name in ("add_frame", "add_turn", "add_hint", "flush_frames", "close"):
+        original = getattr(SessionWriter, name)
+
+        def spy(self, *args, _original=original, **kw):  # type: ignore[no-untyped-def]
+            writers.append(threading.current_thread().name)
+            return _original(self, *args, **kw)
+        monkeypatch.setattr(SessionWriter, name, spy)
+    rec = SessionRecorder(RecordOptions(tmp_path, frames="all"), {}, BUNDLE)
+    from ugotme.server.observers import UtteranceBegan
+
+    rec.on_utterance(UtteranceBegan(0.0, None, time.time()))
+    for i in range(5):
+        rec.on_frame(_frame(i, jpegs[i]))
+    rec.on_turn(_turn("hello", 0.0, 0.2))
+    rec.on_reset(DialogueReset(time.time()))
+    rec.close()
+    assert len(writers) >= 8 and set(writers) == {"ugotme-recorder"}
+
+
+def test_serve_record_flags(tmp_path: Path) -> None:
+    from ugotme.cli import build_parser
+    from ugotme.server.cli import serve_options
+
+    def parse(*extra: str):
+        return serve_options(build_parser().parse_args(["serve", "--bundle", str(tmp_path), *extra]))
+
+    assert parse().record is None
+    opts = parse("--record", str(tmp_path / "rec"), "--record-frames", "all", "--record-max-gb", "0.5")
+    assert opts.record == RecordOptions(tmp_path / "rec", frames="all", max_bytes=2**29)
+    assert parse("--record", str(tmp_path)).record.frames == "turns"  # the default keeps the turns' frames
+    with pytest.raises(ValueError, match="record-max-gb"):
+        parse("--record", str(tmp_path), "--record-max-gb", "-1")
+    with pytest.raises(SystemExit):
+        parse("--record", str(tmp_path), "--record-frames", "some")
