@@ -117,11 +117,15 @@ def _serve(args: argparse.Namespace) -> int:
     except UGotMeError as exc:
         log.error("cannot open bundle %s: %s", opts.bundle, exc)
         return 2
+    observers: list[Any] = []
     try:
-        observers = [_recorder(opts, engine)] if opts.record is not None else []
+        if opts.record is not None:
+            observers.append(_recorder(opts, engine))
         server = Server(engine, opts.server, observers=observers).start()
     except (UGotMeError, OSError) as exc:
         log.error("cannot start the server: %s", exc)
+        for obs in observers:  # a server that never started does not close them
+            obs.close()
         engine.close()
         return 2
     try:
