@@ -20,6 +20,7 @@ from .recorder import DEFAULT_MAX_GB, RecordOptions
 from .recording_format import FRAME_MODES
 from .server import (COMPAT_CHOICES, COMPAT_FRAME_PORT, COMPAT_TURN_PORT, DEFAULT_FRAME_PORT,
                      DEFAULT_TURN_PORT, Server, ServerOptions, run_until_signal)
+from .view import DEFAULT_VIEW_PORT, OperatorView, ViewOptions, view_token
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +35,7 @@ class ServeOptions:
     max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES  # one frame's payload (a ring slot)
     max_frame_pixels: int = DEFAULT_MAX_PIXELS  # one frame's size once decoded
     record: Optional[RecordOptions] = None  # --record: sessions written there
+    view: Optional[ViewOptions] = None  # the live operator page (None: off)
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -80,7 +82,21 @@ def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") 
                    help="frames kept with --record: all, only those inside a turn's window (turns), or none")
     p.add_argument("--record-max-gb", type=float, default=DEFAULT_MAX_GB,
                    help="recording size (this run) at which frames stop being kept; turns are still written")
+    add_view_arguments(p, DEFAULT_VIEW_PORT)
+    p.add_argument("--view-host", default="127.0.0.1",
+                   help="address the view binds. Anything but loopback follows the --host rule (--curve-dir or "
+                        "--insecure) and gets a random token in its URL (plain HTTP: keep it on a private network)")
     p.set_defaults(func=_serve)
+
+
+def add_view_arguments(p: argparse.ArgumentParser, const_port: int) -> None:
+    """``--view [PORT]`` and ``--view-fps`` (serve and demo)."""
+    default = f"default {const_port}; 0: any free port" if const_port else "default: any free port"
+    p.add_argument("--view", nargs="?", type=int, const=const_port, default=None, metavar="PORT",
+                   help=f"serve the live operator page (frame, face boxes, dialogue, figures) on PORT "
+                        f"({default}) of 127.0.0.1; the URL is printed")
+    p.add_argument("--view-fps", type=float, default=ViewOptions.max_fps,
+                   help="frames a second pushed to each browser (JPEG as received; more costs bandwidth)")
 
 
 def serve_options(args: argparse.Namespace) -> ServeOptions:
@@ -92,7 +108,12 @@ def serve_options(args: argparse.Namespace) -> ServeOptions:
         raise ValueError("--record-max-gb must be >= 0")
     record = (RecordOptions(args.record, frames=args.record_frames, max_bytes=int(args.record_max_gb * 2**30))
               if args.record is not None else None)
-    return ServeOptions(bundle=args.bundle, precision=args.precision, record=record,
+    view = None
+    if args.view is not None:
+        host = args.view_host
+        view = ViewOptions(host=host, port=args.view, max_fps=args.view_fps,
+                           token=view_token(host, args.curve_dir is not None, args.insecure))
+    return ServeOptions(bundle=args.bundle, precision=args.precision, view=view, record=record,
                         max_frame_bytes=int(args.max_frame_mb * 2**20), max_frame_pixels=args.max_frame_pixels,
                         server=ServerOptions(
         host=args.host, frame_port=args.frame_port, turn_port=args.turn_port, compat=args.compat,
@@ -117,17 +138,27 @@ def _serve(args: argparse.Namespace) -> int:
     except UGotMeError as exc:
         log.error("cannot open bundle %s: %s", opts.bundle, exc)
         return 2
+    view: Optional[OperatorView] = None
     observers: list[Any] = []
     try:
         if opts.record is not None:
             observers.append(_recorder(opts, engine))
-        server = Server(engine, opts.server, observers=observers).start()
+        view = OperatorView(opts.view).start() if opts.view is not None else None
+        if view is not None:
+            observers.append(view)
+        server = Server(engine, opts.server, observers=observers)
+        if view is not None:
+            view.attach(stats=server.snapshot, info=server.info)
+        server.start()
     except (UGotMeError, OSError) as exc:
         log.error("cannot start the server: %s", exc)
         for obs in observers:  # a server that never started does not close them
             obs.close()
         engine.close()
         return 2
+    if view is not None:
+        sys.stdout.write(f"operator view: {view.url}\n")
+        sys.stdout.flush()
     try:
         return run_until_signal(server)
     finally:
@@ -166,4 +197,4 @@ def _keys(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["register", "ServeOptions", "serve_options"]
+__all__ = ["register", "ServeOptions", "serve_options", "add_view_arguments"]

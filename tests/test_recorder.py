@@ -324,6 +324,8 @@ def test_serve_record_flags(tmp_path: Path) -> None:
     opts = parse("--record", str(tmp_path / "rec"), "--record-frames", "all", "--record-max-gb", "0.5")
     assert opts.record == RecordOptions(tmp_path / "rec", frames="all", max_bytes=2**29)
     assert parse("--record", str(tmp_path)).record.frames == "turns"  # the default keeps the turns' frames
+    both = parse("--record", str(tmp_path), "--view", "0")  # the recorder and the operator view together
+    assert both.record is not None and both.view is not None
     with pytest.raises(ValueError, match="record-max-gb"):
         parse("--record", str(tmp_path), "--record-max-gb", "-1")
     with pytest.raises(SystemExit):
