@@ -55,6 +55,9 @@ class TurnFaceRequest:
     tail_limit: at most this many unprocessed frames are processed now (spread uniformly; the
       others marked strided); None: all. tail_limit_with_faces: the same bound when the processed
       frames already hold a speaker face. face_limit: at most this many faces encoded now; None: all.
+    process_tail: False: frames the worker has not reached are left to it and counted as skipped
+      (a turn that does not fuse faces only counts them: no detection at its end).
+    encode_threads: faces encoded now are split over this many threads (2: both cores).
     """
 
     max_frames: int
@@ -65,6 +68,8 @@ class TurnFaceRequest:
     tail_limit: Optional[int] = None
     tail_limit_with_faces: Optional[int] = None
     face_limit: Optional[int] = None
+    process_tail: bool = True
+    encode_threads: int = 1
 
 
 @dataclass
@@ -122,7 +127,7 @@ class _Window:
 def _track_window(store: FrameStore, refs: list[FrameRef], req: TurnFaceRequest) -> _Window:
     """Process the unreached frames (within the tail limits) and run the window track."""
     notes: list[Note] = []
-    todo = [ref for ref in refs if not store.has(ref)]
+    todo = [ref for ref in refs if not store.has(ref)] if req.process_tail else []
     tail_limit = req.tail_limit
     if todo and req.tail_limit_with_faces is not None and any(store.has_any_crop(r) for r in refs):
         tail_limit = (req.tail_limit_with_faces if tail_limit is None
@@ -148,7 +153,7 @@ def _track_window(store: FrameStore, refs: list[FrameRef], req: TurnFaceRequest)
             k = done.pick
         else:
             status = store.status(ref)
-            if status == FrameStatus.STRIDED:
+            if status == FrameStatus.STRIDED or (status == FrameStatus.EMPTY and not req.process_tail):
                 strided += 1
                 continue
             if status != FrameStatus.OK:
@@ -224,7 +229,8 @@ def turn_faces(store: FrameStore, spec: Speculation, refs: list[FrameRef], req: 
     keys = [store.key(neutral_key, k) for _, k in usable]
     missing = [(ref.slot, key) for (ref, _), key in zip(usable, keys) if not store.has_embedding(ref, key)]
     if missing:
-        store.encode_slots([m[0] for m in missing], [m[1] for m in missing], neutral_face)  # type: ignore[arg-type]
+        store.encode_slots([m[0] for m in missing], [m[1] for m in missing], neutral_face,  # type: ignore[arg-type]
+                           threads=req.encode_threads)
     emb = np.stack([store.embedding(ref) for ref, _ in usable]).astype(np.float32, copy=False)
     return TurnFaces(emb, len(refs), len(win.seq), skipped, win.tail, len(missing),
                      len(usable) - len(missing), notes, failed, used=_used(store, usable))

@@ -1,9 +1,12 @@
 """The vision worker thread: new frames through the speculation as they arrive, yielding to turns.
 
 It owns the pause protocol. A turn (or a neutral-face registration) enters ``paused()``: the
-worker is told to stop at once and finishes at most the frame in flight; ``pause.wait()`` takes
-the vision lock (returning the ms waited) for the stages that touch the frame store; leaving the
-block lets the worker go on. Under load (more than ``stride_backlog`` frames waiting) the worker
+worker yields at once: between frames it stops, and inside a frame it parks at the detector's and
+the encoder's next ``checkpoint`` (between P-Net scales, before R-Net and O-Net, between encoder
+batches), keeping the vision lock and the frame's state, so the turn's graphs get both cores.
+``pause.wait()`` lets a parked frame finish (nothing of it is lost or redone), then takes the
+vision lock (returning the ms waited) for the stages that touch the frame store; leaving the block
+lets the worker go on. Under load (more than ``stride_backlog`` frames waiting) the worker
 strides: stride = backlog // stride_backlog + 1, the next stride - 1 frames are marked strided
 (counted, never used) and the one after them is processed.
 """
@@ -44,16 +47,33 @@ class WorkerOptions:
 class Pause:
     """A turn's hold on the worker (see the module docstring); ``wait`` takes the vision lock once."""
 
-    def __init__(self, lock: threading.Lock) -> None:
+    def __init__(self, lock: threading.Lock, cores_free: threading.Event, parked: Callable[[], bool]) -> None:
         self._lock = lock
+        self._cores_free = cores_free
+        self._parked = parked
         self.held = False
+        self.quiet = False  # quiesce() found the worker parked: the store is read without the lock
 
     def wait(self) -> float:
-        """Take the vision lock (the worker has finished its frame); returns the ms waited."""
+        """Let a parked frame finish, then take the vision lock; returns the ms waited."""
         t0 = time.perf_counter()
         if not self.held:
+            self._cores_free.set()  # a frame parked at a checkpoint goes on to its end
             self._lock.acquire()
             self.held = True
+        return (time.perf_counter() - t0) * 1e3
+
+    def quiesce(self) -> float:
+        """For reading the frame store only: the vision lock, or the worker parked at a checkpoint
+        (it stays parked until the block ends, so nothing in the store changes and its frame in
+        flight is finished after the turn). Returns the ms waited (until the worker's next
+        checkpoint at most)."""
+        t0 = time.perf_counter()
+        while not self.held and not self.quiet:
+            if self._lock.acquire(timeout=0.0005):
+                self.held = True
+            elif self._parked():
+                self.quiet = True
         return (time.perf_counter() - t0) * 1e3
 
 
@@ -71,11 +91,34 @@ class VisionWorker:
         self._lock = threading.Lock()  # held by whoever uses the store / speculation / detector
         self._no_turn = threading.Event()  # cleared while a turn (or registration) needs the cores
         self._no_turn.set()
+        self._cores_free = threading.Event()  # cleared while a turn's graphs run: checkpoints park
+        self._cores_free.set()
+        self._ident: Optional[int] = None  # the worker thread's id: only it parks at checkpoints
+        self.parks = 0  # frames parked mid-way for a turn (read without the lock: a plain int)
+        self.parked = False  # the worker is parked at a checkpoint now
         self._stream_reset = threading.Event()  # a turn ended: restart the speculation
         self._stop = threading.Event()
         self._next = 0  # next ring index to process
         self._thread: Optional[threading.Thread] = None
         self._listeners: list[VisionListener] = []  # replaced, never mutated: read without the lock
+        store.detector.checkpoint = self.checkpoint
+        if store.encoder is not None:
+            store.encoder.checkpoint = self.checkpoint
+
+    def checkpoint(self) -> None:
+        """(The detector's and encoder's checkpoint.) On the worker thread, while a turn holds the
+        cores: park here, keeping the vision lock and the frame's state, until ``pause.wait()``
+        or the end of the turn. Other threads (a turn's own tail) pass straight through."""
+        if self._cores_free.is_set() or threading.get_ident() != self._ident:
+            return
+        self.parks += 1
+        self.parked = True
+        try:
+            while not self._cores_free.wait(0.1):
+                if self._stop.is_set():
+                    return
+        finally:
+            self.parked = False
 
     def add_listener(self, listener: VisionListener) -> None:
         """Call ``listener`` with a FrameVision after each frame the worker processes."""
@@ -98,19 +141,26 @@ class VisionWorker:
     # --- the pause protocol ---------------------------------------------------------------
     @contextlib.contextmanager
     def paused(self) -> Iterator[Pause]:
-        """Hold the worker for the block: it stops at its next check; ``wait()`` takes the lock."""
+        """Hold the worker for the block: it stops or parks at its next check; ``wait()`` takes the lock."""
         self._no_turn.clear()
-        pause = Pause(self._lock)
+        self._cores_free.clear()
+        pause = Pause(self._lock, self._cores_free, lambda: self.parked)
         try:
             yield pause
         finally:
+            self._cores_free.set()
             if pause.held:
                 self._lock.release()
             self._no_turn.set()
 
-    def end_stream(self, end: float) -> None:
-        """(Paused, lock held.) A human turn ending at ``end`` was answered: restart the speculation
-        and post the implicit hint for a follow-on utterance."""
+    def end_stream(self, end: float, now: bool = True) -> None:
+        """(Paused.) A human turn ending at ``end`` was answered: restart the speculation and post
+        the implicit hint for a follow-on utterance. ``now``: the lock is held, restart at once;
+        else (the worker parked mid-frame, quiesce()) before its next frame, after the parked one."""
+        if not now:
+            self.hints.end_turn(end)
+            self._stream_reset.set()
+            return
         self._stream_reset.clear()
         self.speculation.reset()
         self.hints.end_turn(end)
@@ -147,6 +197,7 @@ class VisionWorker:
 
     def _loop(self) -> None:
         """Process new frames one at a time, re-reading the backlog after each so the stride adapts."""
+        self._ident = threading.get_ident()
         while not self._stop.is_set():
             if not self._no_turn.is_set():
                 self._no_turn.wait(0.1)
@@ -194,7 +245,8 @@ class VisionWorker:
             if self._listeners:
                 self._tell(ref, done)
         self._next = ref.index + 1
-        if self.speculation.pending >= opt.encode_batch:
+        # a turn waiting for the lock takes it now; the queued crops are encoded after the turn
+        if self.speculation.pending >= opt.encode_batch and self._no_turn.is_set():
             self._safe(self.speculation.flush, opt.encode_batch)
         return True
 

@@ -147,6 +147,11 @@ class ObservedEngine:
                 if hasattr(obs, "on_utterance"):  # optional: the Observer protocol does not require it
                     self._call(obs, "on_utterance", event)
 
+    def on_partial(self, text: str, speaker: Optional[str] = None) -> None:
+        partial = getattr(self.engine, "on_partial", None)
+        if partial is not None:  # optional for engines, as for the server
+            partial(text, speaker=speaker)
+
     def reset(self) -> None:
         self.engine.reset()
         self._tell("on_reset", DialogueReset(time.time()))
