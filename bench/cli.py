@@ -51,6 +51,7 @@ class BenchOptions:
     partial_match: Optional[float] = None
     partial_lead_s: float = 0.6
     quiet_turns: Optional[int] = None
+    record: Optional[str] = None  # also stream with the server recording (frames mode): a paired run
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -113,6 +114,10 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--quiet-turns", type=int, default=None,
                    help="timed turns before any frame is streamed (the turn path with the vision worker idle; "
                         "default 3, quick 2; 0: skip)")
+    p.add_argument("--record", choices=["all", "turns", "none"], default=None,
+                   help="also run the end-to-end stream with the server recording its sessions "
+                        "(serve --record, --record-frames as given) into a temporary folder: rows "
+                        "labelled '(record MODE)' beside the unrecorded ones")
     p.add_argument("--meld-dir", type=Path, default=None,
                    help="MELD csv folder for real dialogue text (default $UGOTME_MELD_DIR or ../shared/data/meld)")
     p.add_argument("--server-log", type=Path, default=None, help="append the server process's log here")
@@ -132,6 +137,7 @@ def _run_cli(args: argparse.Namespace) -> int:
                             baseline_turns=args.baseline_turns, exact_view=args.exact_view,
                             use_faces=args.use_faces, partial_match=args.partial_match,
                             quiet_turns=args.quiet_turns, partial_lead_s=args.partial_lead,
+                            record=args.record,
                             extra_meta={"argv": list(sys.argv)})
     except ValueError as exc:
         log.error("%s", exc)
@@ -269,7 +275,31 @@ def _bench_bundle(bundle: Path, label: str, opts: BenchOptions, text: Any, stage
         stream_rows, raw = run_stream(bundle, label, text, stream_opts, opts.server_log)
         bundle_meta["stream"] = {k: v for k, v in raw.items() if k != "turns"}
         rows.extend(stream_rows)
+        if opts.record is not None:
+            rows.extend(_recorded_stream(bundle, label, opts, text, stream_opts, bundle_meta))
     _link_ratios(rows, set_ratio)
+    return rows
+
+
+def _recorded_stream(bundle: Path, label: str, opts: BenchOptions, text: Any, stream_opts: Any,
+                     bundle_meta: dict[str, Any]) -> list:
+    """The same stream with the server recording (``opts.record`` frames): the recording's cost."""
+    import dataclasses
+
+    from .report import value_row
+    from .streaming import run_stream
+
+    rec_label = f"{label} (record {opts.record})"
+    rows, raw = run_stream(bundle, rec_label, text, dataclasses.replace(stream_opts, record_frames=opts.record),
+                           opts.server_log)
+    bundle_meta["stream_recorded"] = {k: v for k, v in raw.items() if k != "turns"}
+    recording = (raw.get("server_stats_end") or {}).get("recording") or {}
+    wall = raw["streaming_with_turns"]["wall_s"]
+    rows.append(value_row("recording: bytes written (whole run)", "stream", recording.get("bytes_written", 0) / 2**20,
+                          "MB", rec_label, f"frames kept {recording.get('frames_written', 0)}, turns "
+                          f"{recording.get('turns_written', 0)}, queue drops {recording.get('queue_dropped', 0)}, "
+                          f"write errors {recording.get('write_errors', 0)}; timed phase {wall:.0f} s",
+                          **{k: v for k, v in recording.items() if isinstance(v, (int, float))}))
     return rows
 
 

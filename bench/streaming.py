@@ -69,6 +69,7 @@ class StreamOptions:
     use_faces: str = "always"  # EngineOptions.use_faces of the server: the face path runs even untrained
     start_timeout_s: float = 600.0
     turn_timeout_s: float = 60.0
+    record_frames: Optional[str] = None  # the server records its sessions (serve --record-frames); None: off
     quiet_turns: int = 3  # timed turns before streaming starts (worker idle); 0: skip
     partial_match: Optional[float] = None  # with partials: probability that the last one is the final text
     partial_lead_s: float = 0.6  # the last partial comes this long before the turn (ASR endpointing)
@@ -79,9 +80,12 @@ class ServerProcess:
     """``python -m ugotme.bench.server_process`` as a child process (see the module docstring)."""
 
     def __init__(self, bundle: Path, precision: str, log_file: Optional[Path] = None,
-                 start_timeout_s: float = 600.0, use_faces: str = "always") -> None:
+                 start_timeout_s: float = 600.0, use_faces: str = "always",
+                 record: Optional[tuple[Path, str]] = None) -> None:
         cmd = [sys.executable, "-m", "ugotme.bench.server_process", str(bundle), "--precision", precision,
                "--use-faces", use_faces]
+        if record is not None:  # (folder, frames mode)
+            cmd += ["--record", str(record[0]), "--record-frames", record[1]]
         self._own_log = log_file is None
         if log_file is None:
             fd, name = tempfile.mkstemp(prefix="ugotme-bench-server-", suffix=".log")
@@ -238,10 +242,14 @@ def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOpti
     raw: dict[str, Any] = {"bundle": str(bundle), "precision": options.precision,
                            "use_faces": options.use_faces, "frame_size": size,
                            "fps": options.fps, "turn_seconds": options.turn_seconds,
-                           "jpeg_bytes_mean": sum(map(len, frames)) / len(frames)}
+                           "jpeg_bytes_mean": sum(map(len, frames)) / len(frames),
+                           "record_frames": options.record_frames}
     rows: list[Row] = []
     t_start = time.monotonic()
-    with ServerProcess(bundle, options.precision, log_file, options.start_timeout_s, options.use_faces) as server:
+    record_dir = tempfile.TemporaryDirectory(prefix="ugotme-bench-record-")  # a recording server writes here
+    record = (Path(record_dir.name), options.record_frames) if options.record_frames else None
+    with record_dir, ServerProcess(bundle, options.precision, log_file, options.start_timeout_s, options.use_faces,
+                                   record) as server:
         raw["server_start_s"] = time.monotonic() - t_start
         raw["rss_after_start_mb"] = rss_mb(server.pid)
         proc = psutil.Process(server.pid)

@@ -7,14 +7,17 @@ import logging
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 from ugotme.runtime.errors import UGotMeError
 from ugotme.runtime.jpeg import DEFAULT_MAX_PIXELS, MAX_SIDE
 from ugotme.runtime.ring_buffer import DEFAULT_MAX_FRAME_BYTES
 from ugotme.wire import protocol as P
 
+from . import record_cli
 from .compat import CLOCKS
+from .recorder import DEFAULT_MAX_GB, RecordOptions
+from .recording_format import FRAME_MODES
 from .server import (COMPAT_CHOICES, COMPAT_FRAME_PORT, COMPAT_TURN_PORT, DEFAULT_FRAME_PORT,
                      DEFAULT_TURN_PORT, Server, ServerOptions, run_until_signal)
 from .view import DEFAULT_VIEW_PORT, OperatorView, ViewOptions, view_token
@@ -31,12 +34,14 @@ class ServeOptions:
     precision: str = "auto"
     max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES  # one frame's payload (a ring slot)
     max_frame_pixels: int = DEFAULT_MAX_PIXELS  # one frame's size once decoded
+    record: Optional[RecordOptions] = None  # --record: sessions written there
     view: Optional[ViewOptions] = None  # the live operator page (None: off)
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     _register_serve(sub)
     _register_keys(sub)
+    record_cli.register(sub)
 
 
 def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -70,6 +75,13 @@ def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") 
                         "decoding (a JPEG's from its header): bounds the memory one decode takes (x3 bytes)")
     p.add_argument("--frame-hwm", type=int, default=50,
                    help="frames queued at the receiver before the robot's sends are refused (counted)")
+    p.add_argument("--record", type=Path, metavar="DIR",
+                   help="record each dialogue session (turns, replies, faces used, frames) under DIR; it "
+                        "holds faces and speech: folders 0700, files 0600 (README: Session recording)")
+    p.add_argument("--record-frames", choices=FRAME_MODES, default="turns",
+                   help="frames kept with --record: all, only those inside a turn's window (turns), or none")
+    p.add_argument("--record-max-gb", type=float, default=DEFAULT_MAX_GB,
+                   help="recording size (this run) at which frames stop being kept; turns are still written")
     add_view_arguments(p, DEFAULT_VIEW_PORT)
     p.add_argument("--view-host", default="127.0.0.1",
                    help="address the view binds. Anything but loopback follows the --host rule (--curve-dir or "
@@ -92,12 +104,16 @@ def serve_options(args: argparse.Namespace) -> ServeOptions:
         raise ValueError("--compat humanoidvle needs --robot HOST")
     if args.max_frame_mb <= 0 or args.max_frame_pixels < 1:
         raise ValueError("--max-frame-mb and --max-frame-pixels must be positive")
+    if not args.record_max_gb >= 0:
+        raise ValueError("--record-max-gb must be >= 0")
+    record = (RecordOptions(args.record, frames=args.record_frames, max_bytes=int(args.record_max_gb * 2**30))
+              if args.record is not None else None)
     view = None
     if args.view is not None:
         host = args.view_host
         view = ViewOptions(host=host, port=args.view, max_fps=args.view_fps,
                            token=view_token(host, args.curve_dir is not None, args.insecure))
-    return ServeOptions(bundle=args.bundle, precision=args.precision, view=view,
+    return ServeOptions(bundle=args.bundle, precision=args.precision, view=view, record=record,
                         max_frame_bytes=int(args.max_frame_mb * 2**20), max_frame_pixels=args.max_frame_pixels,
                         server=ServerOptions(
         host=args.host, frame_port=args.frame_port, turn_port=args.turn_port, compat=args.compat,
@@ -123,16 +139,21 @@ def _serve(args: argparse.Namespace) -> int:
         log.error("cannot open bundle %s: %s", opts.bundle, exc)
         return 2
     view: Optional[OperatorView] = None
+    observers: list[Any] = []
     try:
+        if opts.record is not None:
+            observers.append(_recorder(opts, engine))
         view = OperatorView(opts.view).start() if opts.view is not None else None
-        server = Server(engine, opts.server, observers=[view] if view else [])
+        if view is not None:
+            observers.append(view)
+        server = Server(engine, opts.server, observers=observers)
         if view is not None:
             view.attach(stats=server.snapshot, info=server.info)
         server.start()
     except (UGotMeError, OSError) as exc:
         log.error("cannot start the server: %s", exc)
-        if view is not None:
-            view.close()
+        for obs in observers:  # a server that never started does not close them
+            obs.close()
         engine.close()
         return 2
     if view is not None:
@@ -142,6 +163,15 @@ def _serve(args: argparse.Namespace) -> int:
         return run_until_signal(server)
     finally:
         engine.close()
+
+
+def _recorder(opts: ServeOptions, engine: Any) -> Any:
+    """The SessionRecorder for ``opts.record``."""
+    from .recorder import recorder_for
+
+    if opts.record is None:
+        raise ValueError("no --record folder")
+    return recorder_for(engine, opts.bundle, opts.record, opts.server)
 
 
 def _register_keys(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:

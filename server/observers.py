@@ -1,11 +1,13 @@
 """What the server tells its observers (the session recorder, the operator view): each frame as
-received, each turn as answered, each dialogue reset, and (from the engine's vision worker) each
-processed frame's faces.
+received, each turn as answered, each dialogue reset, (from the engine's vision worker) each
+processed frame's faces, and, to observers that define the optional ``on_utterance``, each
+utterance-start hint the engine accepted.
 
 ``ObservedEngine`` wraps the served engine and reports through it, so the wire modes and the
 engine know nothing of observers. Every call comes from a server thread that must not wait
-(frames: the frame receiver; turns and resets: the turn worker, before the reply is sent; vision:
-the engine's worker), so an observer only queues the value and does its work on its own thread.
+(frames: the frame receiver; turns and resets: the turn worker, before the reply is sent; hints:
+the router thread; vision: the engine's worker), so an observer only queues the value and does
+its work on its own thread.
 An observer that raises is logged and dropped; the server goes on.
 """
 
@@ -23,7 +25,7 @@ from .engine_api import Buffer, EngineLike
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FrameReceived", "TurnAnswered", "DialogueReset", "Observer", "ObservedEngine"]
+__all__ = ["FrameReceived", "TurnAnswered", "DialogueReset", "UtteranceBegan", "Observer", "ObservedEngine"]
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,16 @@ class TurnAnswered:
 
 
 @dataclass(frozen=True)
+class UtteranceBegan:
+    """The robot's utterance-start hint, as the engine accepted it (told only to observers that
+    define ``on_utterance``: the recorder keeps it so a replay can re-send it)."""
+
+    start: float  # frame clock, s
+    person_id: Optional[str]
+    received_at: float  # time.time()
+
+
+@dataclass(frozen=True)
 class DialogueReset:
     """The dialogue was reset: a new session begins."""
 
@@ -74,7 +86,9 @@ class Observer(Protocol):
     def on_reset(self, reset: DialogueReset) -> None: ...
 
     def close(self) -> None:
-        """The server stopped: finish the queued work (called once, after the last event)."""
+        """The server stopped: finish the queued work (called once, after the last event).
+
+        Optional, not part of the protocol: ``on_utterance(UtteranceBegan)``, called when defined."""
 
 
 class ObservedEngine:
@@ -126,7 +140,12 @@ class ObservedEngine:
     def begin_utterance(self, start: float, person_id: Optional[str] = None) -> None:
         begin = getattr(self.engine, "begin_utterance", None)
         if begin is not None:  # optional for engines, as for the server
+            received = time.time()
             begin(start, person_id)
+            event = UtteranceBegan(start, person_id, received)
+            for obs in self._observers:
+                if hasattr(obs, "on_utterance"):  # optional: the Observer protocol does not require it
+                    self._call(obs, "on_utterance", event)
 
     def on_partial(self, text: str, speaker: Optional[str] = None) -> None:
         partial = getattr(self.engine, "on_partial", None)
