@@ -24,6 +24,9 @@ def percentiles(values_ms: "list[float]") -> dict[str, float]:
             "mean": float(arr.mean()), "max": float(arr.max())}
 
 
+MAX_SEQ_GAP = 1 << 24  # frames: a gap beyond this (7.7 days at 25 FPS) is not counted as drops
+
+
 class ServerStats:
     """Counts what the server received, dropped, served and refused.
 
@@ -56,9 +59,10 @@ class ServerStats:
             if seq is None:
                 return
             last = self._last_seq.get(frame_id)
-            if last is not None and seq > last + 1:
+            if last is not None and last + 1 < seq <= last + MAX_SEQ_GAP:
                 self.frames_dropped += seq - last - 1
-            # A seq at or below the last one means the sender restarted: start counting afresh.
+            # A seq at or below the last one, or a jump no real stream makes, means the sender
+            # restarted (or lies): start counting afresh, so the count stays a 64-bit wire integer.
             self._last_seq[frame_id] = seq
 
     def error(self, code: ErrorCode, frame: bool = False) -> None:

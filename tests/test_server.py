@@ -332,6 +332,16 @@ def test_sequence_gaps_are_counted_as_dropped(link: NativeLink, jpeg: bytes) -> 
     assert link.stats().frames_dropped == 3
 
 
+def test_a_sequence_jump_no_stream_makes_is_a_restart_not_drops() -> None:
+    from ugotme.server.stats import MAX_SEQ_GAP, ServerStats
+
+    stats = ServerStats()
+    for seq in (0, 2, 2 + MAX_SEQ_GAP + 1, P.INT_MAX, 5, 5 + MAX_SEQ_GAP):  # two jumps, two real gaps
+        stats.frame("cam", seq)
+    assert stats.frames_dropped == 1 + (MAX_SEQ_GAP - 1)
+    assert stats.frames_dropped <= P.INT_MAX and stats.frames_received == 6
+
+
 def test_client_disconnects_and_comes_back(server: Server, jpeg: bytes) -> None:
     first = link_to(server)
     assert first.turn("happy", end=1.0, duration=1.0).emotion == "joy"
