@@ -75,7 +75,7 @@ from .turn_path import TextStates, TurnPath
 from .turn_window import finite_seconds, turn_window
 from .utterance_hint import HintBoard, HintMatch, UtteranceHint
 from .vision_events import VisionListener
-from .vision_worker import VisionWorker, WorkerOptions
+from .vision_worker import Pause, VisionWorker, WorkerOptions
 
 log = logging.getLogger(__name__)
 
@@ -270,7 +270,7 @@ class Engine:
         notes = match.notes(start, self._neutral)
         request = self._face_request(match)
         with self._worker.paused() as pause:  # the worker parks at once: the graphs get both cores
-            text, probs = self._text_states(turn, notes)
+            text, probs = self._text_states(turn, notes, pause)
             timings.tokenize_ms, timings.text_encoder_ms = text.tokenize_ms, text.encode_ms
             early = None
             if not self._faces_into_fusion:  # text alone: answered before the vision lock
@@ -300,15 +300,17 @@ class Engine:
         log.debug("turn %d: %s (%d faces, %.1f ms)", turn_id, answer.emotion, len(fused), timings.total_ms)
         return result
 
-    def _text_states(self, turn: Turn, notes: list[Note]) -> tuple[TextStates, Optional[np.ndarray]]:
+    def _text_states(self, turn: Turn, notes: list[Note], pause: Pause) -> tuple[TextStates, Optional[np.ndarray]]:
         """The turn's text states: the speculative encoding of its exact prompt (its ms: the wait
         for it) or the text encoder now; and the text-only probabilities when speculated too."""
         prompt = self._turns.prompt(turn)
-        if self._speculator is None:
-            return self._turns.encode(prompt), None
-        done, waited_ms = self._speculator.claim(prompt)
+        done, waited_ms = self._speculator.claim(prompt) if self._speculator is not None else (None, 0.0)
         if done is None:
+            if self._faces_into_fusion:  # the worker encodes the queued faces beside the text encoder
+                pause.encode_queued()
             text = self._turns.encode(prompt)
+            if self._speculator is None:
+                return text, None
             self._speculator.note_cold(text.encode_ms)
             return text, None
         notes.append(Note(NoteCode.SPECULATIVE_TEXT))

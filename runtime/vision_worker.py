@@ -4,6 +4,9 @@ It owns the pause protocol. A turn (or a neutral-face registration) enters ``pau
 worker yields at once: between frames it stops, and inside a frame it parks at the detector's and
 the encoder's next ``checkpoint`` (between P-Net scales, before R-Net and O-Net, between encoder
 batches), keeping the vision lock and the frame's state, so the turn's graphs get both cores.
+A turn that runs its text encoder and will fuse faces calls ``pause.encode_queued()``: the worker
+first encodes the crops it has queued (the turn's faces) on its core beside the text encoder, then
+parks, so the turn's tail after the text encoder is left with the frames the worker had not reached.
 ``pause.wait()`` lets a parked frame finish (nothing of it is lost or redone), then takes the
 vision lock (returning the ms waited) for the stages that touch the frame store; leaving the block
 lets the worker go on. Under load (more than ``stride_backlog`` frames waiting) the worker
@@ -47,12 +50,20 @@ class WorkerOptions:
 class Pause:
     """A turn's hold on the worker (see the module docstring); ``wait`` takes the vision lock once."""
 
-    def __init__(self, lock: threading.Lock, cores_free: threading.Event, parked: Callable[[], bool]) -> None:
+    def __init__(self, lock: threading.Lock, cores_free: threading.Event, parked: Callable[[], bool],
+                 wants_faces: threading.Event) -> None:
         self._lock = lock
         self._cores_free = cores_free
         self._parked = parked
+        self._wants_faces = wants_faces
         self.held = False
         self.quiet = False  # quiesce() found the worker parked: the store is read without the lock
+
+    def encode_queued(self) -> None:
+        """The turn runs its text encoder now and will fuse faces: the worker encodes the crops it
+        has queued (the turn's faces) on its core meanwhile, then parks, instead of leaving them all
+        to the turn's tail after the text encoder."""
+        self._wants_faces.set()
 
     def wait(self) -> float:
         """Let a parked frame finish, then take the vision lock; returns the ms waited."""
@@ -96,6 +107,8 @@ class VisionWorker:
         self._ident: Optional[int] = None  # the worker thread's id: only it parks at checkpoints
         self.parks = 0  # frames parked mid-way for a turn (read without the lock: a plain int)
         self.parked = False  # the worker is parked at a checkpoint now
+        self._wants_faces = threading.Event()  # set by Pause.encode_queued: flush before parking
+        self._flushing = False  # (worker thread) encoding queued crops for the turn: do not park
         self._stream_reset = threading.Event()  # a turn ended: restart the speculation
         self._stop = threading.Event()
         self._next = 0  # next ring index to process
@@ -111,14 +124,30 @@ class VisionWorker:
         or the end of the turn. Other threads (a turn's own tail) pass straight through."""
         if self._cores_free.is_set() or threading.get_ident() != self._ident:
             return
+        if self._wants_faces.is_set():
+            if self._flushing:
+                return  # encoding the turn's queued crops: go on
+            self._flush_for_turn()  # (lock held: the frame in flight is between detector stages)
         self.parks += 1
         self.parked = True
         try:
-            while not self._cores_free.wait(0.1):
+            while not self._cores_free.wait(0.005):
                 if self._stop.is_set():
                     return
+                if self._wants_faces.is_set() and self.speculation.pending:
+                    self.parked = False  # (a faces turn waits with wait(), never quiesce())
+                    self._flush_for_turn()
+                    self.parked = True
         finally:
             self.parked = False
+
+    def _flush_for_turn(self) -> None:
+        """(Worker thread, lock held.) Encode every queued crop while the turn's text encoder runs."""
+        self._flushing = True
+        try:
+            self._safe(self.speculation.flush)
+        finally:
+            self._flushing = False
 
     def add_listener(self, listener: VisionListener) -> None:
         """Call ``listener`` with a FrameVision after each frame the worker processes."""
@@ -144,10 +173,11 @@ class VisionWorker:
         """Hold the worker for the block: it stops or parks at its next check; ``wait()`` takes the lock."""
         self._no_turn.clear()
         self._cores_free.clear()
-        pause = Pause(self._lock, self._cores_free, lambda: self.parked)
+        pause = Pause(self._lock, self._cores_free, lambda: self.parked, self._wants_faces)
         try:
             yield pause
         finally:
+            self._wants_faces.clear()
             self._cores_free.set()
             if pause.held:
                 self._lock.release()
@@ -200,7 +230,13 @@ class VisionWorker:
         self._ident = threading.get_ident()
         while not self._stop.is_set():
             if not self._no_turn.is_set():
-                self._no_turn.wait(0.1)
+                if self._wants_faces.is_set() and self.speculation.pending and self._lock.acquire(blocking=False):
+                    try:  # between frames when the turn began: its queued crops, then wait
+                        self._flush_for_turn()
+                    finally:
+                        self._lock.release()
+                    continue
+                self._no_turn.wait(0.01 if self._wants_faces.is_set() else 0.1)
                 continue
             refs, lost = self.ring.refs_since(self._next)
             with self._lock:

@@ -204,3 +204,52 @@ def test_a_text_only_turn_does_not_wait_for_the_parked_frame(default_bundle, sce
     assert parked_at_end == [True]  # the turn's vision bookkeeping ran with the frame parked
     assert s.frames_decoded == len(scene_jpegs) and s.frames_dropped == 0
     assert result[0].probabilities == pytest.approx(want.probabilities, abs=1e-6)
+
+
+def test_a_cold_faces_turn_has_the_worker_encode_its_queued_crops_beside_the_text_encoder(
+        default_bundle, scene_jpegs):
+    """The worker is parked inside the last frame with five crops queued when a turn whose faces
+    reach the fusion runs its text encoder: the worker encodes those crops meanwhile (the turn's
+    tail has only the parked frame's face left), and the answer equals the no-worker path's."""
+    with Engine.from_bundle(default_bundle, _opts(worker=False)) as cold:
+        for i, data in enumerate(scene_jpegs):
+            cold.push_frame(data, i / FPS, i)
+        want = cold.on_turn("Nobody told me about the party.", 0.0, 1.0)
+
+    with Engine.from_bundle(default_bundle, _opts(encode_batch=16)) as eng:
+        worker = eng._worker
+        real = worker.checkpoint
+        in_last, go = threading.Event(), threading.Event()
+
+        def held_checkpoint() -> None:  # the last frame's first checkpoint waits for the test
+            if eng._store.counters.frames_decoded == len(scene_jpegs) - 1 and not in_last.is_set():
+                in_last.set()
+                assert go.wait(30)
+            real()
+
+        eng._store.detector.checkpoint = held_checkpoint
+        queued_before: list[int] = []
+        queued_during: list[int] = []
+        text = eng._turns.text
+        real_encode = text.encode
+
+        def encode(ids, mask, *rest):
+            queued_before.append(worker.speculation.pending)
+            go.set()
+            until = time.monotonic() + 30
+            while worker.speculation.pending and time.monotonic() < until:
+                time.sleep(0.001)
+            queued_during.append(worker.speculation.pending)
+            return real_encode(ids, mask, *rest)
+
+        text.encode = encode  # type: ignore[method-assign]
+        for i, data in enumerate(scene_jpegs):
+            eng.push_frame(data, i / FPS, i)
+        assert in_last.wait(30)
+        got = eng.on_turn("Nobody told me about the party.", 0.0, 1.0)
+        s = eng.stats()
+    assert queued_before == [len(scene_jpegs) - 1] and queued_during == [0]
+    assert s.faces_encoded_stream >= len(scene_jpegs) - 1  # by the worker (the parked frame's: either)
+    assert got.face_frames == want.face_frames == len(scene_jpegs)
+    for lab, p in want.probabilities.items():
+        assert got.probabilities[lab] == pytest.approx(p, abs=1e-5)
