@@ -260,8 +260,7 @@ class FrameStore:
             first = self.encoder.encode(faces[:half])  # type: ignore[union-attr]
         finally:
             rest = second.result()  # waits for the helper; re-raises its error here
-        out = {0: first, 1: rest}
-        emb = np.concatenate([out[0], out[1]])
+        emb = np.concatenate([first, rest])
         for j, slot in enumerate(slots):
             self._emb[slot] = emb[j]
             self._emb_key[slot] = keys[j]

@@ -105,7 +105,8 @@ class ObservedEngine:
 
     def _guarded(self, obs: Observer, method: str) -> Any:
         def call(value: object) -> None:
-            self._call(obs, method, value)
+            if obs in self._observers:  # dropped after a failure, or closed: the engine still calls
+                self._call(obs, method, value)
         return call
 
     def _call(self, obs: Observer, method: str, value: object) -> None:

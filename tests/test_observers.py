@@ -114,3 +114,31 @@ def test_engine_vision_listener_gets_each_processed_frame(tmp_path, mtcnn_dir) -
     assert seen[2].faces == () and seen[2].active is None and seen[3].faces == ()
     assert all(v.focus is None for v in seen)  # whole-frame detection (focus_every=0)
     assert np.isfinite(seen[0].faces[seen[0].active].score)
+
+
+def test_a_dropped_or_closed_observer_gets_no_more_vision_events() -> None:
+    """The engine keeps calling its vision listeners; ObservedEngine stops passing them on to an
+    observer that failed once, and to every observer after close()."""
+    from ugotme.server.observers import ObservedEngine
+
+    class VisionEngine(FakeEngine):
+        def __init__(self) -> None:
+            super().__init__()
+            self.listeners: list = []
+
+        def add_vision_listener(self, listener) -> None:
+            self.listeners.append(listener)
+
+    engine = VisionEngine()
+    good, broken = Collector(), Collector(fail_on="vision")
+    observed = ObservedEngine(engine, [good, broken])
+    broken_calls = []
+    broken.on_vision = lambda v: (broken_calls.append(v), 1 / 0)  # type: ignore[method-assign]
+    for value in ("a", "b"):
+        for listener in engine.listeners:
+            listener(value)
+    assert good.events == ["a", "b"] and broken_calls == ["a"]
+    observed.close()
+    for listener in engine.listeners:
+        listener("c")
+    assert good.events == ["a", "b"] and broken_calls == ["a"]
