@@ -40,7 +40,7 @@ from ugotme.runtime.manifest import (DEFAULT_WEIGHTS_KEY, LABELS, ROLE_FACE, ROL
                                      sha256_file)
 
 from .default_weights import DEFAULT_FILE, minilm_dir
-from .onnx_io import ExportError, require
+from .onnx_io import ExportError, externalize_weights, require
 from .reference_preprocess import NEUTRAL_NORM_OPTION, REFERENCE_TEXT_REPLACEMENTS, reference_face_preprocess
 
 log = logging.getLogger(__name__)
@@ -201,7 +201,7 @@ def build_bundle(opts: ExportOptions) -> Manifest:
     if out.exists() and not opts.overwrite:
         raise BundleError(f"{out} exists; choose another --out or pass --overwrite to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    progress = _Progress(total=8)
+    progress = _Progress(total=9)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
         manifest = _build_into(tmp, opts, progress)
@@ -283,6 +283,9 @@ def _build_into(tmp: Path, opts: ExportOptions, progress: _Progress) -> Manifest
     graphs[ROLE_FUSION] = fusion_spec
     for role, note in src.notes.items():
         graphs[role].notes = "; ".join(n for n in (graphs[role].notes, note) if n)
+    progress.step("large graphs' weights into their own files")
+    for spec in graphs.values():
+        spec.files = {prec: externalize_weights(tmp, f) for prec, f in spec.files.items()}
 
     name = opts.name or f"ugotme-{opts.source}"
     untrained = sorted(r for r, g in graphs.items() if not g.trained)

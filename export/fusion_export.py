@@ -35,6 +35,7 @@ from ugotme.runtime.sessions import SessionOptions, make_session
 from ugotme.runtime.text import pad_batch
 
 from .onnx_io import ExportError, agreement_gate, export_onnx, graph_file, max_abs_gate, require, run_onnx
+from .quantization import quantize_dynamic_int8
 from .vl2e import VL2E
 
 log = logging.getLogger(__name__)
@@ -212,13 +213,9 @@ def dynamic_vs_exact_gates(vl2e: VL2E, dynamic_file: Path, text_file: Path,
 
 
 def _fusion_int8(spec: GraphSpec, bundle_dir: Path, fp32_file: Path, real: dict[str, np.ndarray]) -> None:
-    import onnx
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
     out = Path(bundle_dir) / INT8_FILE
     try:
-        quantize_dynamic(str(fp32_file), str(out), per_channel=True, weight_type=QuantType.QInt8,
-                         extra_options={"MatMulConstBOnly": True, "DefaultTensorType": onnx.TensorProto.FLOAT})
+        quantize_dynamic_int8(fp32_file, out)
         got = run_onnx(out, real)[0]
     except Exception as exc:  # noqa: BLE001 - onnxruntime's quantizer raises assorted types
         out.unlink(missing_ok=True)

@@ -3,6 +3,7 @@ run of the exported file, and gate records (parity/accuracy figures written into
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Sequence
@@ -91,6 +92,33 @@ def require(gates: Sequence[GateRecord], what: str) -> None:
     if failed:
         raise ExportError(f"{what}: parity gates failed: " + "; ".join(
             f"{g.name} {g.metric}={g.value:.3g} (threshold {g.threshold:.3g})" for g in failed))
+
+
+EXTERNAL_DATA_MIN_BYTES = 4 << 20  # graphs at least this large keep their weights in a separate file
+
+
+def externalize_weights(bundle_dir: Path, record: GraphFile,
+                        min_bytes: int = EXTERNAL_DATA_MIN_BYTES) -> GraphFile:
+    """Move a large graph's weights into ``<file>.data`` beside it (ONNX external data) and return
+    its updated record. onnxruntime maps that file, so the packed weights it builds replace the
+    originals instead of doubling them (measured: the paper-size int8 text encoder session 624 ->
+    353 MB); small graphs and graphs already split are returned as they are."""
+    import onnx
+
+    path = Path(bundle_dir) / record.file
+    if record.data_file or path.stat().st_size < min_bytes:
+        return record
+    data_rel = str(Path(record.file).with_name(Path(record.file).name + ".data"))
+    model = onnx.load(str(path))
+    onnx.save(model, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
+              location=Path(data_rel).name, size_threshold=1024)
+    del model
+    data = Path(bundle_dir) / data_rel
+    data.chmod(path.stat().st_mode & 0o777)  # onnx creates it private; the bundle's files share one mode
+    log.info("%s: weights in %s (%.1f MB)", record.file, data_rel, data.stat().st_size / 1e6)
+    return dataclasses.replace(record, sha256=sha256_file(path), size_bytes=path.stat().st_size,
+                               data_file=data_rel, data_sha256=sha256_file(data),
+                               data_size_bytes=data.stat().st_size)
 
 
 def graph_file(bundle_dir: Path, rel: str, precision: str, quantization: str = "",

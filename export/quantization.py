@@ -1,4 +1,5 @@
-"""Static QDQ int8 quantization of CNN graphs with real calibration inputs, and a latency probe.
+"""int8 quantization: static QDQ of CNN graphs with real calibration inputs, dynamic int8 of
+transformer MatMuls, and a latency probe.
 
 Static (calibrated) QDQ int8 is what makes the CNNs faster here; dynamic int8 quantizes
 activations at run time and is about 5x slower than fp32 on these convolutions (DESIGN.md 4), so
@@ -22,6 +23,48 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from ugotme.runtime.sessions import SessionOptions, make_session
 
 log = logging.getLogger(__name__)
+
+
+def fold_initializer_identities(model) -> int:
+    """Let every node read an initializer directly where the exporter put an Identity in between
+    (it does so for a module applied twice, e.g. VL2E's one cross-modal transformer used in both
+    directions); the quantizer only quantizes MatMuls whose weight is an initializer. Returns how
+    many Identity nodes were removed."""
+    inits = {i.name for i in model.graph.initializer}
+    outputs = {o.name for o in model.graph.output}
+    alias = {n.output[0]: n.input[0] for n in model.graph.node
+             if n.op_type == "Identity" and n.input[0] in inits and n.output[0] not in outputs}
+    if not alias:
+        return 0
+    kept = [n for n in model.graph.node if not (n.op_type == "Identity" and n.output[0] in alias)]
+    for node in kept:
+        for k, name in enumerate(node.input):
+            if name in alias:
+                node.input[k] = alias[name]
+    del model.graph.node[:]
+    model.graph.node.extend(kept)
+    return len(alias)
+
+
+def quantize_dynamic_int8(fp32_path: Path, int8_path: Path) -> None:
+    """Dynamic per-channel int8 of every MatMul with a constant weight (shared weights included:
+    ``fold_initializer_identities``). Raises whatever onnxruntime's quantizer raises."""
+    import onnx
+    from onnxruntime.quantization import quantize_dynamic
+
+    fp32_path, int8_path = Path(fp32_path), Path(int8_path)
+    with tempfile.TemporaryDirectory(dir=int8_path.parent, prefix=".dq-") as tmp:
+        source = fp32_path
+        model = onnx.load(str(fp32_path))
+        folded = fold_initializer_identities(model)
+        if folded:
+            source = Path(tmp) / "folded.onnx"
+            onnx.save(model, str(source))
+            log.info("%s: %d shared weights read directly for quantization", fp32_path.name, folded)
+        del model
+        # DefaultTensorType: shape inference cannot type outputs of the fused com.microsoft ops.
+        quantize_dynamic(str(source), str(int8_path), per_channel=True, weight_type=QuantType.QInt8,
+                         extra_options={"MatMulConstBOnly": True, "DefaultTensorType": onnx.TensorProto.FLOAT})
 
 
 class ArrayCalibrationReader(CalibrationDataReader):

@@ -26,7 +26,7 @@ from torch import nn
 from ugotme.runtime.manifest import ROLE_TEXT, GateRecord, GraphSpec, graph_signature
 
 from .onnx_io import ExportError, cosine_gate, export_onnx, graph_file, max_abs_gate, require, run_onnx
-from .quantization import median_latency_ms
+from .quantization import median_latency_ms, quantize_dynamic_int8
 
 log = logging.getLogger(__name__)
 
@@ -204,17 +204,11 @@ def build_int8(fp32_path: Path, int8_path: Path, *, num_heads: int, hidden_size:
                real: tuple[np.ndarray, np.ndarray]) -> Int8Outcome:
     """Transformer fusion (kept only if the fused graph keeps the manifest's names), then dynamic
     per-channel int8, then the accuracy gate on ``real`` (ids, mask). Never raises on a failed gate."""
-    import onnx
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
     fp32_path, int8_path = Path(fp32_path), Path(int8_path)
     with tempfile.TemporaryDirectory(dir=int8_path.parent, prefix=".int8-") as tmp:
         source, fused = _fuse(fp32_path, Path(tmp) / "fused.onnx", num_heads=num_heads, hidden_size=hidden_size)
         try:
-            # DefaultTensorType: shape inference cannot type outputs of the fused com.microsoft ops.
-            quantize_dynamic(str(source), str(int8_path), per_channel=True, weight_type=QuantType.QInt8,
-                             extra_options={"MatMulConstBOnly": True,
-                                            "DefaultTensorType": onnx.TensorProto.FLOAT})
+            quantize_dynamic_int8(source, int8_path)
         except Exception as exc:  # noqa: BLE001 - onnxruntime's quantizer raises assorted types
             int8_path.unlink(missing_ok=True)
             return Int8Outcome(False, f"rejected: dynamic quantization failed: {exc}", fused=fused)

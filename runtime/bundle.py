@@ -101,10 +101,11 @@ def _open_sessions(path: Path, manifest: Manifest, roles: Sequence[str], options
         gf = choose_file(role, spec, options.precision)
         file = path / gf.file
         if check_file:
-            if not file.is_file():
-                raise ManifestError(f"graph {role}: {gf.file} missing from bundle {path}")
-            if options.verify_hashes and sha256_file(file) != gf.sha256:
-                raise ManifestError(f"graph {role}: {gf.file} sha256 differs from the manifest")
+            for rel, digest in gf.paths().items():
+                if not (path / rel).is_file():
+                    raise ManifestError(f"graph {role}: {rel} missing from bundle {path}")
+                if options.verify_hashes and sha256_file(path / rel) != digest:
+                    raise ManifestError(f"graph {role}: {rel} sha256 differs from the manifest")
         try:
             sess = make_session(file, options.session_for(role))
         except Exception as exc:  # onnxruntime raises its own exception types

@@ -275,10 +275,9 @@ class Engine:
             early = None
             if not self._faces_into_fusion:  # text alone: answered before the vision lock
                 early = self._turns.answer(text, np.zeros((0, self._store.dim), np.float32), probs)
-            # a turn that only reads the store does not wait for a parked frame to finish
-            timings.vision_wait_ms = pause.wait() if request.process_tail else pause.quiesce()
-            t = time.perf_counter()
             refs = self._ring.window(match.start, end)
+            timings.vision_wait_ms, request = self._hold_vision(pause, request, refs)
+            t = time.perf_counter()
             faces = turn_faces(self._store, self._worker.speculation, refs, request)
             self._worker.end_stream(end, now=pause.held)
             timings.vision_tail_ms = (time.perf_counter() - t) * 1e3
@@ -316,6 +315,24 @@ class Engine:
         notes.append(Note(NoteCode.SPECULATIVE_TEXT))
         return dataclasses.replace(done.states, tokenize_ms=prompt.tokenize_ms, encode_ms=waited_ms), \
             done.probabilities
+
+    def _hold_vision(self, pause: Pause, request: TurnFaceRequest, refs: list) -> tuple[float, TurnFaceRequest]:
+        """Take the frame store for the turn's faces; returns the ms waited and the request.
+
+        A turn that only reads the store does not wait for a parked frame to finish. Nor does a
+        bounded turn whose window already holds speaker crops (its tail would skip the frames the
+        worker has not reached): it reads and encodes with the worker parked in its detector, and
+        the frame in flight, left out of this turn, is finished after it."""
+        if not request.process_tail:
+            return pause.quiesce(), request
+        if request.tail_limit_with_faces != 0:
+            return pause.wait(), request
+        waited = pause.quiesce(encoder=True)
+        if pause.held:
+            return waited, request
+        if any(self._store.has_any_crop(r) for r in refs):
+            return waited, dataclasses.replace(request, process_tail=False)
+        return waited + pause.wait(), request
 
     def _face_request(self, match: HintMatch) -> TurnFaceRequest:
         opt = self.options

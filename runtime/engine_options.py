@@ -39,6 +39,7 @@ class EngineOptions:
     turn_threads: int = 2  # intra-op threads of the text encoder and fusion (they run with the worker paused)
     vision_threads: int = 1  # intra-op threads of MTCNN and the face encoder (the worker's one core)
     allow_spinning: bool = False  # onnxruntime spin-waiting (off: sessions share 2 cores)
+    turn_spinning: bool = True  # turn sessions spin inside a run (the worker is parked) and stop at its end
     ring_capacity: int = DEFAULT_CAPACITY  # frames buffered (640 = 25.6 s at 25 FPS)
     max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES  # largest frame a ring slot holds
     max_frame_pixels: int = DEFAULT_MAX_PIXELS  # largest frame in pixels, checked before decoding (JPEG: header)
@@ -98,7 +99,8 @@ class EngineOptions:
 
     def bundle_options(self) -> BundleOptions:
         vision = SessionOptions(intra_op_threads=self.vision_threads, allow_spinning=self.allow_spinning)
-        turn = SessionOptions(intra_op_threads=self.turn_threads, allow_spinning=self.allow_spinning)
+        turn = SessionOptions(intra_op_threads=self.turn_threads, allow_spinning=self.allow_spinning,
+                              spin_within_run=self.turn_spinning)
         sessions = {r: vision for r in VISION_ROLES} | {r: turn for r in TURN_ROLES}
         return BundleOptions(precision=self.precision, sessions=sessions, verify_hashes=self.verify_hashes)
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import enum
 import logging
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Hashable, Optional
 
@@ -101,7 +100,6 @@ class FrameStore:
         self._emb = np.zeros((cap, self.dim if encode else 0), np.float32)
         self._emb_key: list[Optional[Hashable]] = [None] * cap
         self._batch = np.zeros((encoder.max_batch if encode and encoder else 0, 3, size, size), np.float32)
-        self._helper: Optional[ThreadPoolExecutor] = None  # the second thread of encode_slots(threads=2)
 
     # --- reading the facts ----------------------------------------------------------------
     def has(self, ref: FrameRef) -> bool:
@@ -228,48 +226,22 @@ class FrameStore:
 
     def encode_slots(self, slots: list[int], keys: list[Hashable], neutral: np.ndarray, threads: int = 1) -> None:
         """Encode the stored crops of ``slots`` against ``neutral`` (3, S, S) float32.
-
-        threads: 2 splits the faces between the calling thread and a helper, each running the
-        (one-thread) encoder session on its half: a turn's tail on both cores, no second session.
-        """
+        threads: 2 runs the encoder on both cores (a turn's tail; FaceEncoder.encode)."""
         self.normaliser.reset(neutral)
-        if threads > 1 and len(slots) > 1:
-            self._encode_split(slots, keys)
-            return
-        for i in range(0, len(slots), len(self._batch)):
-            chunk = slots[i:i + len(self._batch)]
-            batch = self._batch[:len(chunk)]
-            for j, slot in enumerate(chunk):
-                self.preprocess_crop(slot, batch[j])
-            emb = self.encoder.encode(self.normaliser.apply(batch, out=batch))  # type: ignore[union-attr]
-            for j, slot in enumerate(chunk):
-                self._emb[slot] = emb[j]
-                self._emb_key[slot] = keys[i + j]
-
-    def _encode_split(self, slots: list[int], keys: list[Hashable]) -> None:
-        """(encode_slots, the normaliser reset.) The faces in two halves on two threads."""
-        faces = np.empty((len(slots), *self._batch.shape[1:]), np.float32)
+        faces = self._batch if len(slots) <= len(self._batch) else np.empty(
+            (len(slots), *self._batch.shape[1:]), np.float32)
+        faces = faces[:len(slots)]
         for j, slot in enumerate(slots):
             self.preprocess_crop(slot, faces[j])
-        faces = self.normaliser.apply(faces, out=faces)
-        half = (len(slots) + 1) // 2
-        if self._helper is None:
-            self._helper = ThreadPoolExecutor(1, thread_name_prefix="ugotme-tail-encode")
-        second = self._helper.submit(self.encoder.encode, faces[half:])  # type: ignore[union-attr]
-        try:
-            first = self.encoder.encode(faces[:half])  # type: ignore[union-attr]
-        finally:
-            rest = second.result()  # waits for the helper; re-raises its error here
-        emb = np.concatenate([first, rest])
+        emb = self.encoder.encode(self.normaliser.apply(faces, out=faces), threads=threads)  # type: ignore[union-attr]
         for j, slot in enumerate(slots):
             self._emb[slot] = emb[j]
             self._emb_key[slot] = keys[j]
 
     def close(self) -> None:
-        """Stop the helper thread of the split encoding (if it was started)."""
-        if self._helper is not None:
-            self._helper.shutdown(wait=True)
-            self._helper = None
+        """Stop the encoder's helper thread (if it was started)."""
+        if self.encoder is not None:
+            self.encoder.close()
 
     def croppable(self, ref: FrameRef, k: int) -> bool:
         """Whether face k of a processed frame lies (partly) inside the frame: what a crop needs,

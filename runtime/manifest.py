@@ -147,12 +147,25 @@ class GateRecord:
 
 @dataclass
 class GraphFile:
+    """One graph file; large graphs keep their weights in ``data_file`` (ONNX external data, beside
+    the graph), which onnxruntime maps instead of copying, so a session holds one copy of them."""
+
     file: str
     sha256: str
     size_bytes: int
     precision: str  # "fp32" | "int8"
     quantization: str = ""  # "" | "dynamic-per-channel" | "static-qdq"
     gates: list[GateRecord] = field(default_factory=list)
+    data_file: str = ""  # the weights file named inside ``file``; "" when they are embedded
+    data_sha256: str = ""
+    data_size_bytes: int = 0
+
+    def paths(self) -> dict[str, str]:
+        """The files this graph is made of (relative path -> sha256)."""
+        out = {self.file: self.sha256}
+        if self.data_file:
+            out[self.data_file] = self.data_sha256
+        return out
 
 
 @dataclass
@@ -322,8 +335,11 @@ class Manifest:
             for prec, f in g.files.items():
                 if prec not in PRECISIONS or f.precision != prec:
                     raise ManifestError(f"graph {role}: bad precision entry {prec!r}/{f.precision!r}")
-                if Path(f.file).is_absolute() or ".." in Path(f.file).parts:
-                    raise ManifestError(f"graph {role}: file {f.file!r} must be inside the bundle")
+                for rel in f.paths():
+                    if Path(rel).is_absolute() or ".." in Path(rel).parts:
+                        raise ManifestError(f"graph {role}: file {rel!r} must be inside the bundle")
+                if f.data_file and Path(f.data_file).parent != Path(f.file).parent:
+                    raise ManifestError(f"graph {role}: weights file {f.data_file!r} must be beside {f.file!r}")
         if self.text.truncation_side not in ("left", "right"):
             raise ManifestError(f"text.truncation_side {self.text.truncation_side!r}")
         if self.fusion.variant not in ("reference", "masked"):
@@ -344,7 +360,7 @@ class Manifest:
         out = dict(self.extra_files)
         for g in self.graphs.values():
             for f in g.files.values():
-                out[f.file] = f.sha256
+                out.update(f.paths())
         return out
 
 

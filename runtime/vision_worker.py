@@ -7,7 +7,8 @@ batches), keeping the vision lock and the frame's state, so the turn's graphs ge
 A turn that runs its text encoder and will fuse faces calls ``pause.encode_queued()``: the worker
 first encodes the crops it has queued (the turn's faces) on its core beside the text encoder, then
 parks, so the turn's tail after the text encoder is left with the frames the worker had not reached.
-``pause.wait()`` lets a parked frame finish (nothing of it is lost or redone), then takes the
+``pause.wait()`` lets a parked frame finish (nothing of it is lost or redone; an encoder batch it
+still runs is split over both cores, the turn's thread being idle meanwhile), then takes the
 vision lock (returning the ms waited) for the stages that touch the frame store; leaving the block
 lets the worker go on. Under load (more than ``stride_backlog`` frames waiting) the worker
 strides: stride = backlog // stride_backlog + 1, the next stride - 1 frames are marked strided
@@ -51,11 +52,12 @@ class Pause:
     """A turn's hold on the worker (see the module docstring); ``wait`` takes the vision lock once."""
 
     def __init__(self, lock: threading.Lock, cores_free: threading.Event, parked: Callable[[], bool],
-                 wants_faces: threading.Event) -> None:
+                 wants_faces: threading.Event, in_flush: Callable[[], bool]) -> None:
         self._lock = lock
         self._cores_free = cores_free
         self._parked = parked
         self._wants_faces = wants_faces
+        self._in_flush = in_flush
         self.held = False
         self.quiet = False  # quiesce() found the worker parked: the store is read without the lock
 
@@ -74,17 +76,21 @@ class Pause:
             self.held = True
         return (time.perf_counter() - t0) * 1e3
 
-    def quiesce(self) -> float:
+    def quiesce(self, encoder: bool = False) -> float:
         """For reading the frame store only: the vision lock, or the worker parked at a checkpoint
         (it stays parked until the block ends, so nothing in the store changes and its frame in
-        flight is finished after the turn). Returns the ms waited (until the worker's next
-        checkpoint at most)."""
+        flight is finished after the turn). ``encoder``: the turn also encodes stored crops, so a
+        worker parked inside a batch of encodings (whose buffers it holds) is let finish instead:
+        ``wait()``. Returns the ms waited (until the worker's next checkpoint at most)."""
         t0 = time.perf_counter()
         while not self.held and not self.quiet:
             if self._lock.acquire(timeout=0.0005):
                 self.held = True
             elif self._parked():
-                self.quiet = True
+                if encoder and self._in_flush():
+                    self.wait()
+                else:
+                    self.quiet = True
         return (time.perf_counter() - t0) * 1e3
 
 
@@ -107,6 +113,7 @@ class VisionWorker:
         self._ident: Optional[int] = None  # the worker thread's id: only it parks at checkpoints
         self.parks = 0  # frames parked mid-way for a turn (read without the lock: a plain int)
         self.parked = False  # the worker is parked at a checkpoint now
+        self.parked_in_flush = False  # ... at the encoder's, inside a batch of encodings
         self._wants_faces = threading.Event()  # set by Pause.encode_queued: flush before parking
         self._flushing = False  # (worker thread) encoding queued crops for the turn: do not park
         self._stream_reset = threading.Event()  # a turn ended: restart the speculation
@@ -116,30 +123,50 @@ class VisionWorker:
         self._listeners: list[VisionListener] = []  # replaced, never mutated: read without the lock
         store.detector.checkpoint = self.checkpoint
         if store.encoder is not None:
-            store.encoder.checkpoint = self.checkpoint
+            store.encoder.checkpoint = self._encoder_checkpoint
+            store.encoder.hurry = self.turn_waits
 
     def checkpoint(self) -> None:
-        """(The detector's and encoder's checkpoint.) On the worker thread, while a turn holds the
-        cores: park here, keeping the vision lock and the frame's state, until ``pause.wait()``
-        or the end of the turn. Other threads (a turn's own tail) pass straight through."""
+        """(The detector's checkpoint.) On the worker thread, while a turn holds the cores: park
+        here, keeping the vision lock and the frame's state, until ``pause.wait()`` or the end of
+        the turn. Other threads (a turn's own tail) pass straight through."""
+        self._park(inside_flush=False)
+
+    def _encoder_checkpoint(self) -> None:
+        """(The encoder's checkpoint, inside a flush.) The same, except that when the turn asks for
+        its queued crops (``encode_queued``) the flush in hand goes on: it is those crops. It never
+        starts a second flush inside this one (that would reuse the batch buffer in hand)."""
+        self._park(inside_flush=True)
+
+    def _park(self, inside_flush: bool) -> None:
         if self._cores_free.is_set() or threading.get_ident() != self._ident:
             return
         if self._wants_faces.is_set():
-            if self._flushing:
+            if inside_flush or self._flushing:
                 return  # encoding the turn's queued crops: go on
             self._flush_for_turn()  # (lock held: the frame in flight is between detector stages)
         self.parks += 1
+        self.parked_in_flush = inside_flush
         self.parked = True
         try:
             while not self._cores_free.wait(0.005):
                 if self._stop.is_set():
                     return
-                if self._wants_faces.is_set() and self.speculation.pending:
-                    self.parked = False  # (a faces turn waits with wait(), never quiesce())
-                    self._flush_for_turn()
-                    self.parked = True
+                if self._wants_faces.is_set():
+                    if inside_flush:
+                        return  # the flush in hand is the turn's queued crops
+                    if self.speculation.pending:
+                        self.parked = False  # (a faces turn waits with wait(), never quiesce())
+                        self._flush_for_turn()
+                        self.parked = True
         finally:
             self.parked = False
+
+    def turn_waits(self) -> bool:
+        """(The encoder's hurry.) On the worker thread: a turn is blocked in ``pause.wait()`` on the
+        work in hand, so its core is idle and the batch may be split over both."""
+        return (not self._no_turn.is_set() and self._cores_free.is_set()
+                and threading.get_ident() == self._ident)
 
     def _flush_for_turn(self) -> None:
         """(Worker thread, lock held.) Encode every queued crop while the turn's text encoder runs."""
@@ -173,7 +200,8 @@ class VisionWorker:
         """Hold the worker for the block: it stops or parks at its next check; ``wait()`` takes the lock."""
         self._no_turn.clear()
         self._cores_free.clear()
-        pause = Pause(self._lock, self._cores_free, lambda: self.parked, self._wants_faces)
+        pause = Pause(self._lock, self._cores_free, lambda: self.parked, self._wants_faces,
+                      lambda: self.parked_in_flush)
         try:
             yield pause
         finally:
@@ -282,7 +310,9 @@ class VisionWorker:
                 self._tell(ref, done)
         self._next = ref.index + 1
         # a turn waiting for the lock takes it now; the queued crops are encoded after the turn
-        if self.speculation.pending >= opt.encode_batch and self._no_turn.is_set():
+        # (unless a turn ended meanwhile: the speculation restarts first, dropping them)
+        if (self.speculation.pending >= opt.encode_batch and self._no_turn.is_set()
+                and not self._stream_reset.is_set()):
             self._safe(self.speculation.flush, opt.encode_batch)
         return True
 

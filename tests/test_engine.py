@@ -89,6 +89,21 @@ def test_turn_without_frames_is_answered_from_text(stub_bundle):
         assert eng.stats().turns == 2
 
 
+def test_turn_sessions_spin_inside_a_run_only_and_vision_sessions_never(stub_bundle):
+    from ugotme.runtime.bundle import open_bundle
+    from ugotme.runtime.manifest import ROLE_FUSION, ROLE_TEXT
+
+    def config(session, key):
+        return session.get_session_options().get_session_config_entry(key)
+
+    for turn_spinning, want in ((True, "1"), (False, "0")):
+        bundle = open_bundle(stub_bundle, EngineOptions(turn_spinning=turn_spinning).bundle_options())
+        for role, session in bundle.sessions.items():
+            turn = role in (ROLE_TEXT, ROLE_FUSION)
+            assert config(session, "session.intra_op.allow_spinning") == (want if turn else "0"), role
+            assert config(session, "session.force_spinning_stop") == (want if turn else "0"), role
+
+
 def test_robot_turns_join_the_context_and_reset_forgets(stub_bundle):
     with Engine.from_bundle(stub_bundle, opts()) as eng, Engine.from_bundle(stub_bundle, opts()) as fresh:
         robot = eng.on_turn("I am so sorry to hear that.", 0.0, 1.0, from_robot=True)

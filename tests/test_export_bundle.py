@@ -83,6 +83,42 @@ def test_default_bundle_opens_and_refuses_a_corrupt_copy(default_bundle, tmp_pat
         verify_hashes(Manifest.load(copy), copy)
 
 
+@pytest.mark.slow
+def test_default_bundle_large_graphs_keep_their_weights_beside_them(default_bundle, tmp_path):
+    import shutil
+
+    import onnx
+
+    m = Manifest.load(default_bundle)
+    split = {f.file: f for g in m.graphs.values() for f in g.files.values() if f.data_file}
+    assert {"text_encoder.onnx", "fusion.onnx", "face_encoder.onnx"} <= set(split)
+    for f in split.values():
+        assert f.data_file == f.file + ".data"
+        assert f.data_sha256 == sha256_file(default_bundle / f.data_file)
+        assert f.data_size_bytes == (default_bundle / f.data_file).stat().st_size > 4 << 20
+        assert (default_bundle / f.file).stat().st_size < 4 << 20  # the graph file holds no weights
+    for f in (f for g in m.graphs.values() for f in g.files.values() if not f.data_file):
+        assert f.size_bytes < 4 << 20, f.file
+    # every MatMul of the int8 fusion with a constant weight is quantized, the shared module's too
+    if "int8" in m.graphs["fusion"].files:
+        graph = onnx.load(str(default_bundle / m.graphs["fusion"].files["int8"].file)).graph
+        consts = {i.name for i in graph.initializer} | {n.output[0] for n in graph.node
+                                                        if n.op_type in ("Identity", "Constant")}
+        float_weights = [n.name for n in graph.node if n.op_type == "MatMul" and n.input[1] in consts]
+        assert float_weights == []
+    copy = tmp_path / "copy"
+    shutil.copytree(default_bundle, copy)
+    data = copy / split["text_encoder.onnx"].data_file
+    with open(data, "r+b") as fh:
+        fh.seek(data.stat().st_size // 2)
+        fh.write(b"\x00\x01\x02\x03")
+    with pytest.raises(ManifestError, match="text_encoder.onnx.data"):
+        open_bundle(copy)
+    data.unlink()
+    with pytest.raises(ManifestError, match="text_encoder.onnx.data: missing"):
+        open_bundle(copy)
+
+
 def test_existing_output_folder_is_refused(tmp_path, capsys):
     out = tmp_path / "bundle"
     out.mkdir()

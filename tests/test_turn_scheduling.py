@@ -57,20 +57,21 @@ def _opts(**kw) -> EngineOptions:
     return EngineOptions(seed=0, use_faces="always", focus_every=0, vision_stride="off", **kw)
 
 
-@pytest.mark.parametrize("where", ["detector", "encoder"])
-def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle, scene_jpegs, where):
+@pytest.mark.parametrize("where, partial", [("detector", False), ("encoder", False), ("encoder", True)])
+def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle, scene_jpegs, where, partial):
     """The worker is held inside a frame's cascade (or a batch of face encodings) when the turn
-    arrives: it parks there (the text encoder runs while it is parked), the frame is finished
-    after the text encoder, every frame is decoded exactly once, and the answer equals the
-    no-worker path's."""
+    arrives: it parks there (the text encoder runs while it is parked; a batch of the queued crops
+    the turn asked for goes on instead), the frame is finished after the text encoder, every frame
+    is decoded exactly once, and the answer equals the no-worker path's. With the text speculated
+    from a partial, the turn waits on the parked batch at once, which then runs on both cores."""
     with Engine.from_bundle(default_bundle, _opts(worker=False)) as cold:
         for i, data in enumerate(scene_jpegs):
             cold.push_frame(data, i / FPS, i)
         want = cold.on_turn("I can't believe it, that's amazing!", 0.0, 1.0)
 
+    text_said = "I can't believe it, that's amazing!"
     with Engine.from_bundle(default_bundle, _opts()) as eng:
         worker = eng._worker
-        real = worker.checkpoint
         in_frame, go = threading.Event(), threading.Event()
 
         def held_checkpoint() -> None:  # the first checkpoint of the first frame waits for the test
@@ -80,39 +81,69 @@ def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle
             real()
 
         if where == "detector":
+            real = eng._store.detector.checkpoint
             eng._store.detector.checkpoint = held_checkpoint
         else:
+            real = eng._store.encoder.checkpoint
             eng._store.encoder.checkpoint = held_checkpoint
+        spec, encoder = eng._worker.speculation, eng._store.encoder
+        real_flush, real_split = spec.flush, encoder._run_split
+        depth, max_depth, split_by = [0], [0], []
+
+        def flush(*a):  # a flush never starts inside another (they share the batch buffer)
+            depth[0] += 1
+            max_depth[0] = max(max_depth[0], depth[0])
+            try:
+                return real_flush(*a)
+            finally:
+                depth[0] -= 1
+
+        def run_split(batch):
+            split_by.append(threading.current_thread().name)
+            return real_split(batch)
+
+        spec.flush = flush  # type: ignore[method-assign]
+        encoder._run_split = run_split  # type: ignore[method-assign]
         parked_while_encoding: list[bool] = []
         text = eng._turns.text
         real_encode = text.encode
 
+        def idle() -> bool:  # parked at a checkpoint, or done with the queued crops, between frames
+            return worker.parked or not worker._lock.locked()
+
         def encode(ids, mask, *rest):
             until = time.monotonic() + 30  # the held frame reaches its checkpoint once released
-            while not worker.parked and time.monotonic() < until:
+            while not idle() and time.monotonic() < until:
                 time.sleep(0.001)
-            parked_while_encoding.append(worker.parked)
+            parked_while_encoding.append(idle())
             return real_encode(ids, mask, *rest)
 
         text.encode = encode  # type: ignore[method-assign]
         for i, data in enumerate(scene_jpegs):
             eng.push_frame(data, i / FPS, i)
         assert in_frame.wait(30)
+        if partial:  # encoded by the speculator while the worker is held
+            eng.on_partial(text_said)
+            assert eng._speculator.wait_idle(30)
+            text.encode = real_encode  # type: ignore[method-assign]
+            parked_while_encoding.append(True)
         result: list = []
-        turn = threading.Thread(target=lambda: result.append(
-            eng.on_turn("I can't believe it, that's amazing!", 0.0, 1.0)))
+        turn = threading.Thread(target=lambda: result.append(eng.on_turn(text_said, 0.0, 1.0)))
         turn.start()
         deadline = time.monotonic() + 30
-        while worker._cores_free.is_set() and time.monotonic() < deadline:
-            time.sleep(0.001)  # until the turn holds the cores
+        while worker._no_turn.is_set() and time.monotonic() < deadline:
+            time.sleep(0.001)  # until the turn holds the worker
         go.set()  # the held frame goes on to its checkpoint, where it parks
         turn.join(60)
         assert not turn.is_alive() and result
         got = result[0]
         assert parked_while_encoding == [True]
+        assert max_depth[0] == 1
+        assert ("ugotme-vision" in split_by) == partial  # only a batch a turn waits on is split
         assert eng.wait_idle(60)
         s = eng.stats()
-    assert s.frames_parked >= 1
+    # a batch of the crops the turn asked for (encode_queued) goes on instead of parking
+    assert s.frames_parked >= (0 if where == "encoder" and not partial else 1)
     assert s.frames_decoded == len(scene_jpegs)  # the parked frame was finished, none redone or lost
     assert s.frames_dropped == 0 and s.decode_errors == 0
     assert got.face_frames == want.face_frames == len(scene_jpegs)
@@ -251,5 +282,54 @@ def test_a_cold_faces_turn_has_the_worker_encode_its_queued_crops_beside_the_tex
     assert queued_before == [len(scene_jpegs) - 1] and queued_during == [0]
     assert s.faces_encoded_stream >= len(scene_jpegs) - 1  # by the worker (the parked frame's: either)
     assert got.face_frames == want.face_frames == len(scene_jpegs)
+    for lab, p in want.probabilities.items():
+        assert got.probabilities[lab] == pytest.approx(p, abs=1e-5)
+
+
+def test_a_bounded_faces_turn_leaves_the_frame_in_flight_to_the_worker(default_bundle, scene_jpegs):
+    """Bounded mode (the deployment's), faces fused, the window already holding speaker crops: the
+    turn does not wait for the frame the worker has parked in its detector: it answers from the
+    frames before (as the no-worker path over those frames); the parked frame is finished after
+    the turn, decoded once, and its crop (queued after the turn ended) is not encoded."""
+    text = "Nobody told me about the party."
+    n = len(scene_jpegs)
+    with Engine.from_bundle(default_bundle, _opts(worker=False)) as cold:
+        for i, data in enumerate(scene_jpegs[:-1]):
+            cold.push_frame(data, i / FPS, i)
+        want = cold.on_turn(text, 0.0, 1.0)
+    with Engine.from_bundle(default_bundle, EngineOptions(seed=0, use_faces="always", focus_every=0,
+                                                          encode_batch=16)) as eng:
+        worker = eng._worker
+        real = worker.checkpoint
+        in_last, go = threading.Event(), threading.Event()
+
+        def held_checkpoint() -> None:  # the last frame's first checkpoint waits for the test
+            if eng._store.counters.frames_decoded == n - 1 and not in_last.is_set():
+                in_last.set()
+                assert go.wait(30)
+            real()
+
+        eng._store.detector.checkpoint = held_checkpoint
+        for i, data in enumerate(scene_jpegs):
+            eng.push_frame(data, i / FPS, i)
+        assert in_last.wait(30)
+        result: list = []
+        turn = threading.Thread(target=lambda: result.append(eng.on_turn(text, 0.0, 1.0)))
+        turn.start()
+        deadline = time.monotonic() + 30
+        while worker._no_turn.is_set() and time.monotonic() < deadline:
+            time.sleep(0.001)
+        go.set()  # the held frame parks at its checkpoint; the turn does not wait for it
+        turn.join(60)
+        assert not turn.is_alive() and result
+        assert eng.wait_idle(60)
+        s = eng.stats()
+    got = result[0]
+    assert got.face_frames == want.face_frames == n - 1
+    assert got.frames_in_window == n and got.frames_skipped == 1
+    assert s.frames_decoded == n and s.frames_strided == 0 and s.frames_dropped == 0
+    # the queued crops were encoded by the worker beside the text encoder; the parked frame's own
+    # crop, queued after the turn had ended, was dropped with the restarted speculation
+    assert s.faces_encoded_stream == n - 1 and s.faces_reused == n - 1 and s.faces_encoded_tail == 0
     for lab, p in want.probabilities.items():
         assert got.probabilities[lab] == pytest.approx(p, abs=1e-5)

@@ -1,0 +1,53 @@
+"""Dynamic int8 of MatMuls whose weight the exporter shares through Identity nodes (a module applied
+twice): the folding lets the quantizer quantize both uses, and the result still computes the graph."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+onnx = pytest.importorskip("onnx")
+pytest.importorskip("torch")
+
+from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+
+from ugotme.export.quantization import fold_initializer_identities, quantize_dynamic_int8  # noqa: E402
+from ugotme.runtime.sessions import make_session  # noqa: E402
+
+
+def _shared_weight_model(w: np.ndarray):
+    """y = (x @ W) @ W', where the second use reads W through an Identity (as torch.onnx emits)."""
+    nodes = [helper.make_node("MatMul", ["x", "W"], ["h"], name="first"),
+             helper.make_node("Identity", ["W"], ["W_again"], name="share"),
+             helper.make_node("MatMul", ["h", "W_again"], ["y"], name="second")]
+    graph = helper.make_graph(nodes, "shared", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [4, 64])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [4, 64])],
+                              [numpy_helper.from_array(w, "W")])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def _float_matmuls(model) -> list[str]:
+    consts = {i.name for i in model.graph.initializer} | {n.output[0] for n in model.graph.node
+                                                          if n.op_type == "Identity"}
+    return [n.name for n in model.graph.node if n.op_type == "MatMul" and n.input[1] in consts]
+
+
+def test_fold_lets_every_use_of_a_shared_weight_be_quantized(tmp_path):
+    rng = np.random.default_rng(0)
+    w = (rng.standard_normal((64, 64)) / 8).astype(np.float32)
+    model = _shared_weight_model(w)
+    assert fold_initializer_identities(model) == 1
+    assert [n.op_type for n in model.graph.node] == ["MatMul", "MatMul"]
+    assert fold_initializer_identities(model) == 0
+
+    src = tmp_path / "shared.onnx"
+    onnx.save(_shared_weight_model(w), str(src))
+    out = tmp_path / "shared.int8.onnx"
+    quantize_dynamic_int8(src, out)
+    q = onnx.load(str(out))
+    assert _float_matmuls(q) == []
+    assert sum(n.op_type in ("MatMulInteger", "DynamicQuantizeMatMul") for n in q.graph.node) == 2
+    x = rng.standard_normal((4, 64)).astype(np.float32)
+    got = make_session(out).run(None, {"x": x})[0]
+    want = (x @ w) @ w
+    assert np.max(np.abs(got - want)) < 0.05 * np.max(np.abs(want))
