@@ -3,9 +3,9 @@
 Targets (DESIGN.md section 4, issue 5): paper-size int8 (masked variant, real text length) turn
 end -> command p50 <= 150 ms and p95 <= 250 ms while streaming; >= 20x faster than the PyTorch
 baseline end to end; MTCNN cascade >= 1.5x faster than facenet-style eager; 25 FPS 1280x720
-sustained using at most one core; peak RSS <= 1.5 GB (paper-size int8) / 400 MB (default); RSS
-growth < 20 MB over 10 minutes; issue 14: p50 <= 60 ms and p95 <= 100 ms when the last
-partial transcript matched the final text.
+sustained using at most one core; RSS growth < 20 MB over 10 minutes; issue 14: p50 <= 60 ms and
+p95 <= 100 ms when the last partial transcript matched the final text, reference-exact padding
+p50 <= 300 ms, peak RSS <= 1.2 GB (paper-size int8) / 400 MB (default).
 """
 
 from __future__ import annotations
@@ -19,12 +19,13 @@ TURN_P50_MS = 150.0
 TURN_P95_MS = 250.0
 MATCHED_P50_MS = 60.0
 MATCHED_P95_MS = 100.0
+EXACT_P50_MS = 300.0  # reference-exact padding (256 tokens, 100 face slots), cold
 E2E_SPEEDUP = 20.0
 MTCNN_SPEEDUP = 1.5
 STREAM_FPS = 25.0
 STREAM_FPS_SLACK = 0.97  # 24.25 FPS over a window counts as keeping up (timer granularity)
 STREAM_MAX_CORES = 1.0
-RSS_PAPER_MB = 1500.0
+RSS_PAPER_MB = 1200.0
 RSS_DEFAULT_MB = 400.0
 GROWTH_MB_PER_10_MIN = 20.0
 
@@ -54,7 +55,9 @@ def evaluate(rows: Sequence[Any], meta: dict[str, Any]) -> list[dict[str, Any]]:
                 scope = "reference-exact padding, reported beside the target"
             else:
                 scope = "paper-size target, shown for comparison"
-            out.append(_target("turn end -> command p50", label, e2e.latency.median, TURN_P50_MS, False, "ms", scope))
+            exact = paper and info.get("padding") == "exact"
+            out.append(_target("turn end -> command p50", label, e2e.latency.median,
+                               EXACT_P50_MS if exact else TURN_P50_MS, False, "ms", scope))
             out.append(_target("turn end -> command p95", label, e2e.latency.p95, TURN_P95_MS, False, "ms", scope))
             if e2e.ratio is not None:
                 out.append(_target("end to end vs PyTorch baseline", label, e2e.ratio, E2E_SPEEDUP, True, "x"))

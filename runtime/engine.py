@@ -21,7 +21,8 @@ stages together (docs/ARCHITECTURE.md has the diagram):
   ``TurnPath.answer`` (fusion, policy) -> one ``TurnResult``; robot turns join the dialogue
   context and are answered at once;
 * partials: ``on_partial`` hands an interim transcript to the ``TextSpeculator`` (its thread, one
-  core) and returns at once;
+  core) and returns at once; with faces fused the worker then encodes each crop as it comes, so the
+  turn finds no batch of crops left;
 * hints: ``begin_utterance`` and every turn's end post to the ``HintBoard``; the worker re-anchors
   its speculation on them, and a turn starting within ``hint_tolerance`` of one starts there, so
   its streamed embeddings are reused (the result equals the no-worker path's for the same frames).
@@ -228,6 +229,8 @@ class Engine:
         turn = self._turns.admit(text, speaker, False)
         if self._speculator is not None:
             self._speculator.submit(turn)
+            if self._faces_into_fusion:
+                self._worker.expect_turn()
 
     def on_turn(self, text: str, start: Optional[float], end: float, speaker: Optional[str] = None,
                 from_robot: bool = False, duration: Optional[float] = None,

@@ -117,6 +117,7 @@ class VisionWorker:
         self._wants_faces = threading.Event()  # set by Pause.encode_queued: flush before parking
         self._flushing = False  # (worker thread) encoding queued crops for the turn: do not park
         self._stream_reset = threading.Event()  # a turn ended: restart the speculation
+        self._turn_near = threading.Event()  # a partial came: encode each crop at once until the turn
         self._stop = threading.Event()
         self._next = 0  # next ring index to process
         self._thread: Optional[threading.Thread] = None
@@ -215,6 +216,7 @@ class VisionWorker:
         """(Paused.) A human turn ending at ``end`` was answered: restart the speculation and post
         the implicit hint for a follow-on utterance. ``now``: the lock is held, restart at once;
         else (the worker parked mid-frame, quiesce()) before its next frame, after the parked one."""
+        self._turn_near.clear()
         if not now:
             self.hints.end_turn(end)
             self._stream_reset.set()
@@ -222,6 +224,12 @@ class VisionWorker:
         self._stream_reset.clear()
         self.speculation.reset()
         self.hints.end_turn(end)
+
+    def expect_turn(self) -> None:
+        """An interim transcript came: the turn is near, so each speaker crop is encoded as soon as
+        its frame is processed (batches of one, a little dearer a face) and the turn finds at most
+        the frame in flight left to do, not a batch."""
+        self._turn_near.set()
 
     def request_stream_reset(self) -> None:
         """Restart the speculation before the next frame (robot turns, dialogue resets): no waiting."""
@@ -311,9 +319,9 @@ class VisionWorker:
         self._next = ref.index + 1
         # a turn waiting for the lock takes it now; the queued crops are encoded after the turn
         # (unless a turn ended meanwhile: the speculation restarts first, dropping them)
-        if (self.speculation.pending >= opt.encode_batch and self._no_turn.is_set()
-                and not self._stream_reset.is_set()):
-            self._safe(self.speculation.flush, opt.encode_batch)
+        batch = 1 if self._turn_near.is_set() else opt.encode_batch
+        if self.speculation.pending >= batch and self._no_turn.is_set() and not self._stream_reset.is_set():
+            self._safe(self.speculation.flush, batch)
         return True
 
     @staticmethod

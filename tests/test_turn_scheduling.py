@@ -333,3 +333,38 @@ def test_a_bounded_faces_turn_leaves_the_frame_in_flight_to_the_worker(default_b
     assert s.faces_encoded_stream == n - 1 and s.faces_reused == n - 1 and s.faces_encoded_tail == 0
     for lab, p in want.probabilities.items():
         assert got.probabilities[lab] == pytest.approx(p, abs=1e-5)
+
+
+def test_after_a_partial_the_worker_encodes_each_crop_as_it_comes(default_bundle, scene_jpegs):
+    """Faces fused: once an interim transcript came, the worker encodes each speaker crop right
+    after its frame (batches of one) instead of waiting for a full batch, until the turn ends."""
+    with Engine.from_bundle(default_bundle, _opts(encode_batch=16)) as eng:
+        spec = eng._worker.speculation
+        real_flush = spec.flush
+        limits: list = []
+
+        def flush(limit=None):
+            limits.append(limit)
+            return real_flush(limit)
+
+        spec.flush = flush  # type: ignore[method-assign]
+        seq = 0
+
+        def push(count: int) -> None:
+            nonlocal seq
+            for _ in range(count):
+                eng.push_frame(scene_jpegs[seq % len(scene_jpegs)], seq / FPS, seq)
+                seq += 1
+                assert eng.wait_idle(30)
+
+        push(3)
+        before = list(limits)
+        eng.on_partial("I can't believe")
+        push(3)
+        during = limits[len(before):]
+        eng.on_turn("I can't believe it", 0.0, seq / FPS)
+        mark = len(limits)
+        push(3)
+        after = limits[mark:]
+    assert 1 not in before and 1 not in after  # idle flushes only (limit None): batch 16 not reached
+    assert during.count(1) == 3  # one crop per frame, as each frame was processed
