@@ -58,9 +58,8 @@ from .errors import TurnError, UGotMeError
 from .face_encoder import FaceEncoder
 from .face_preprocess import FacePreprocessor, NeutralNormaliser
 from .frame_store import FrameStore, NeutralFaceError
-from .fusion import Fusion
 from .jpeg import decode_frame
-from .manifest import ROLE_FACE, ROLE_FUSION, ROLE_TEXT, Manifest
+from .manifest import ROLE_FACE, ROLE_TEXT, Manifest
 from .mtcnn import DetectorOptions, FaceDetector
 from .notes import Note, NoteCode
 from .policy import ExpressionPolicy
@@ -154,15 +153,12 @@ class Engine:
                  (time.perf_counter() - t0) * 1e3)
 
     def _speculation_sessions(self) -> SpeculationSessions:
-        """(Speculation thread, first partial.) One-thread sessions of the text encoder, and of the
-        fusion when faces do not reach it (its text-only answer is then speculated too)."""
+        """(Speculation thread, first partial.) A one-thread session of the text encoder; when faces
+        do not reach the fusion, its text-only answer is speculated too, on the turn path's fusion."""
         b, opt = self._bundle, self.options
         so = SessionOptions(intra_op_threads=opt.speculate_threads, allow_spinning=opt.allow_spinning)
         text = TextEncoder(make_session(b.path / b.chosen[ROLE_TEXT].file, so), b.manifest.graphs[ROLE_TEXT])
-        fusion = None if self._faces_into_fusion else Fusion(
-            make_session(b.path / b.chosen[ROLE_FUSION].file, so), b.manifest.graphs[ROLE_FUSION],
-            b.manifest.fusion)
-        return SpeculationSessions(text, fusion)
+        return SpeculationSessions(text, None if self._faces_into_fusion else self._turns.fusion)
 
     @classmethod
     def from_bundle(cls, path: Union[str, Path], options: Optional[EngineOptions] = None) -> "Engine":

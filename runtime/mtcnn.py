@@ -179,7 +179,7 @@ class FaceDetector:
         ``image`` pixels, clipped to the image), in full-image coordinates, largest first.
 
         The focus mode of the streaming worker (``vision.py``): around a tracked speaker's box
-        with a minimum near half its size, the pyramid starts small (a region three faces wide
+        with a minimum of most of its size, the pyramid starts small (a region three faces wide
         gives a first level of about 72 px), so P-Net costs a fraction of a full frame's and
         R-Net sees a handful of candidates. The region is shrunk with INTER_AREA to at most
         ``REGION_MAX_SIDE`` first (a near face need not be searched at full resolution).

@@ -36,7 +36,7 @@ from .ring_buffer import FrameRef
 __all__ = ["Speculation", "focus_region", "FOCUS_WIDTHS", "FOCUS_MIN_FACE"]
 
 FOCUS_WIDTHS = 3.0  # the focus region is this many face widths wide (and high), centred on the box
-FOCUS_MIN_FACE = 0.5  # ... and searched for faces of at least this fraction of the box's side
+FOCUS_MIN_FACE = 0.7  # ... for faces of at least this fraction of the box's side (no face shrinks 30 % a frame)
 
 
 def focus_region(box: tuple[float, float, float, float], min_size: float

@@ -48,8 +48,9 @@ class PartialCounters:
 
 @dataclass(frozen=True)
 class SpeculationSessions:
-    """The speculator's own one-thread sessions (``fusion`` None: the faces reach the fusion, so
-    the fusion waits for the turn's faces)."""
+    """The speculator's sessions: its own one-thread text encoder, and the fusion for the text-only
+    answer (the turn path's own session: a text-only fusion run is a few ms, a second session
+    tens of MB; None: the faces reach the fusion, so the fusion waits for the turn's faces)."""
 
     text: TextEncoder
     fusion: Optional[Fusion]

@@ -54,9 +54,9 @@ def centre_face(faces, width):
 def test_focus_region_is_three_widths_around_the_box():
     region, min_face = focus_region((100.0, 200.0, 180.0, 300.0), min_size=40)
     assert region == pytest.approx((-10.0, 100.0, 290.0, 400.0))  # side 100 (the taller), centred
-    assert min_face == 40.0  # half the shorter side (40) and the track's minimum (40)
+    assert min_face == pytest.approx(56.0)  # 0.7 of the shorter side (80), above the track's minimum (40)
     _, min_face = focus_region((0.0, 0.0, 200.0, 200.0), min_size=40)
-    assert min_face == 100.0
+    assert min_face == pytest.approx(140.0)
 
 
 def test_region_detection_finds_the_speaker_only(detector, scene_bgr):
