@@ -57,6 +57,20 @@ def _opts(**kw) -> EngineOptions:
     return EngineOptions(seed=0, use_faces="always", focus_every=0, vision_stride="off", **kw)
 
 
+def _turn_while_held(eng: Engine, text: str, go: threading.Event):
+    """Answer a turn on its own thread; once it holds the worker, let the held frame go on."""
+    result: list = []
+    turn = threading.Thread(target=lambda: result.append(eng.on_turn(text, 0.0, 1.0)))
+    turn.start()
+    deadline = time.monotonic() + 30
+    while eng._worker._no_turn.is_set() and time.monotonic() < deadline:
+        time.sleep(0.001)  # until the turn holds the worker
+    go.set()  # the held frame goes on to its checkpoint, where it parks
+    turn.join(60)
+    assert not turn.is_alive() and result
+    return result[0]
+
+
 @pytest.mark.parametrize("where, partial", [("detector", False), ("encoder", False), ("encoder", True)])
 def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle, scene_jpegs, where, partial):
     """The worker is held inside a frame's cascade (or a batch of face encodings) when the turn
@@ -127,16 +141,7 @@ def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle
             assert eng._speculator.wait_idle(30)
             text.encode = real_encode  # type: ignore[method-assign]
             parked_while_encoding.append(True)
-        result: list = []
-        turn = threading.Thread(target=lambda: result.append(eng.on_turn(text_said, 0.0, 1.0)))
-        turn.start()
-        deadline = time.monotonic() + 30
-        while worker._no_turn.is_set() and time.monotonic() < deadline:
-            time.sleep(0.001)  # until the turn holds the worker
-        go.set()  # the held frame goes on to its checkpoint, where it parks
-        turn.join(60)
-        assert not turn.is_alive() and result
-        got = result[0]
+        got = _turn_while_held(eng, text_said, go)
         assert parked_while_encoding == [True]
         assert max_depth[0] == 1
         assert ("ugotme-vision" in split_by) == partial  # only a batch a turn waits on is split
@@ -221,20 +226,12 @@ def test_a_text_only_turn_does_not_wait_for_the_parked_frame(default_bundle, sce
         for i, data in enumerate(scene_jpegs):
             eng.push_frame(data, i / FPS, i)
         assert in_frame.wait(30)
-        result: list = []
-        turn = threading.Thread(target=lambda: result.append(eng.on_turn(text, 0.0, 1.0)))
-        turn.start()
-        deadline = time.monotonic() + 30
-        while worker._cores_free.is_set() and time.monotonic() < deadline:
-            time.sleep(0.001)
-        go.set()
-        turn.join(60)
-        assert not turn.is_alive() and result
+        got = _turn_while_held(eng, text, go)
         assert eng.wait_idle(60)
         s = eng.stats()
     assert parked_at_end == [True]  # the turn's vision bookkeeping ran with the frame parked
     assert s.frames_decoded == len(scene_jpegs) and s.frames_dropped == 0
-    assert result[0].probabilities == pytest.approx(want.probabilities, abs=1e-6)
+    assert got.probabilities == pytest.approx(want.probabilities, abs=1e-6)
 
 
 def test_a_cold_faces_turn_has_the_worker_encode_its_queued_crops_beside_the_text_encoder(
@@ -313,18 +310,9 @@ def test_a_bounded_faces_turn_leaves_the_frame_in_flight_to_the_worker(default_b
         for i, data in enumerate(scene_jpegs):
             eng.push_frame(data, i / FPS, i)
         assert in_last.wait(30)
-        result: list = []
-        turn = threading.Thread(target=lambda: result.append(eng.on_turn(text, 0.0, 1.0)))
-        turn.start()
-        deadline = time.monotonic() + 30
-        while worker._no_turn.is_set() and time.monotonic() < deadline:
-            time.sleep(0.001)
-        go.set()  # the held frame parks at its checkpoint; the turn does not wait for it
-        turn.join(60)
-        assert not turn.is_alive() and result
+        got = _turn_while_held(eng, text, go)  # it does not wait for the parked frame
         assert eng.wait_idle(60)
         s = eng.stats()
-    got = result[0]
     assert got.face_frames == want.face_frames == n - 1
     assert got.frames_in_window == n and got.frames_skipped == 1
     assert s.frames_decoded == n and s.frames_strided == 0 and s.frames_dropped == 0
