@@ -51,13 +51,12 @@ class WorkerOptions:
 class Pause:
     """A turn's hold on the worker (see the module docstring); ``wait`` takes the vision lock once."""
 
-    def __init__(self, lock: threading.Lock, cores_free: threading.Event, parked: Callable[[], bool],
-                 wants_faces: threading.Event, in_flush: Callable[[], bool]) -> None:
+    def __init__(self, lock: threading.Lock, cores_free: threading.Event,
+                 parked: Callable[[bool], Optional[bool]], wants_faces: threading.Event) -> None:
         self._lock = lock
         self._cores_free = cores_free
-        self._parked = parked
+        self._parked = parked  # VisionWorker.quiet_for_turn
         self._wants_faces = wants_faces
-        self._in_flush = in_flush
         self.held = False
         self.quiet = False  # quiesce() found the worker parked: the store is read without the lock
 
@@ -86,11 +85,12 @@ class Pause:
         while not self.held and not self.quiet:
             if self._lock.acquire(timeout=0.0005):
                 self.held = True
-            elif self._parked():
-                if encoder and self._in_flush():
-                    self.wait()
-                else:
-                    self.quiet = True
+                continue
+            parked = self._parked(encoder)
+            if parked is None:
+                self.wait()
+            elif parked:
+                self.quiet = True
         return (time.perf_counter() - t0) * 1e3
 
 
@@ -114,6 +114,7 @@ class VisionWorker:
         self.parks = 0  # frames parked mid-way for a turn (read without the lock: a plain int)
         self.parked = False  # the worker is parked at a checkpoint now
         self.parked_in_flush = False  # ... at the encoder's, inside a batch of encodings
+        self._park_lock = threading.Lock()  # a park's state changes and a turn's reading of it
         self._wants_faces = threading.Event()  # set by Pause.encode_queued: flush before parking
         self._flushing = False  # (worker thread) encoding queued crops for the turn: do not park
         self._stream_reset = threading.Event()  # a turn ended: restart the speculation
@@ -147,21 +148,39 @@ class VisionWorker:
                 return  # encoding the turn's queued crops: go on
             self._flush_for_turn()  # (lock held: the frame in flight is between detector stages)
         self.parks += 1
-        self.parked_in_flush = inside_flush
-        self.parked = True
+        with self._park_lock:
+            self.parked_in_flush = inside_flush
+            self.parked = True
         try:
             while not self._cores_free.wait(0.005):
                 if self._stop.is_set():
                     return
-                if self._wants_faces.is_set():
-                    if inside_flush:
-                        return  # the flush in hand is the turn's queued crops
-                    if self.speculation.pending:
-                        self.parked = False  # (a faces turn waits with wait(), never quiesce())
-                        self._flush_for_turn()
+                with self._park_lock:  # a turn that took the store quiet has cleared wants_faces
+                    flush = self._wants_faces.is_set() and (inside_flush or self.speculation.pending > 0)
+                    if flush:
+                        self.parked = False
+                if flush and inside_flush:
+                    return  # the flush in hand is the turn's queued crops
+                if flush:
+                    self._flush_for_turn()
+                    with self._park_lock:
                         self.parked = True
         finally:
-            self.parked = False
+            with self._park_lock:
+                self.parked = False
+
+    def quiet_for_turn(self, encoder: bool) -> Optional[bool]:
+        """(Turn thread, ``Pause.quiesce``.) True: the worker is parked and stays so until the turn
+        ends (no flush for the turn starts after this), so the store may be read without the lock
+        (and, ``encoder``, crops encoded); False: not parked now; None: parked inside an encoder
+        batch, whose buffers it holds: the turn must ``wait()`` for it."""
+        with self._park_lock:
+            if not self.parked:
+                return False
+            if encoder and self.parked_in_flush:
+                return None
+            self._wants_faces.clear()
+            return True
 
     def turn_waits(self) -> bool:
         """(The encoder's hurry.) On the worker thread: a turn is blocked in ``pause.wait()`` on the
@@ -201,8 +220,7 @@ class VisionWorker:
         """Hold the worker for the block: it stops or parks at its next check; ``wait()`` takes the lock."""
         self._no_turn.clear()
         self._cores_free.clear()
-        pause = Pause(self._lock, self._cores_free, lambda: self.parked, self._wants_faces,
-                      lambda: self.parked_in_flush)
+        pause = Pause(self._lock, self._cores_free, self.quiet_for_turn, self._wants_faces)
         try:
             yield pause
         finally:

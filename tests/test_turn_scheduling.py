@@ -356,3 +356,22 @@ def test_after_a_partial_the_worker_encodes_each_crop_as_it_comes(default_bundle
         after = limits[mark:]
     assert 1 not in before and 1 not in after  # idle flushes only (limit None): batch 16 not reached
     assert during.count(1) == 3  # one crop per frame, as each frame was processed
+
+
+def test_a_turn_takes_the_store_quiet_only_from_a_worker_parked_outside_an_encoder_batch(default_bundle):
+    """quiet_for_turn: not parked -> False; parked in the detector -> True, and the turn's request
+    for queued crops is withdrawn (no flush starts while the turn reads); parked inside an encoder
+    batch, for a turn that encodes -> None (it must wait for the batch)."""
+    with Engine.from_bundle(default_bundle, _opts(worker=False)) as eng:
+        worker = eng._worker
+        with worker.paused() as pause:
+            pause.encode_queued()
+            assert worker.quiet_for_turn(encoder=True) is False
+            worker.parked, worker.parked_in_flush = True, True
+            assert worker.quiet_for_turn(encoder=True) is None
+            assert worker.quiet_for_turn(encoder=False) is True
+            pause.encode_queued()
+            worker.parked_in_flush = False
+            assert worker.quiet_for_turn(encoder=True) is True
+            assert not worker._wants_faces.is_set()
+            worker.parked = False
