@@ -15,7 +15,8 @@ stages together (docs/ARCHITECTURE.md has the diagram):
   encode per slot);
 * a human turn: the worker parks at once (mid-frame at a checkpoint) -> ``TurnPath.prompt`` ->
   the speculative encoding of that exact prompt (``TextSpeculator``, from interim transcripts)
-  or the text encoder on both cores -> the worker's frame in flight finished, the vision lock ->
+  or the text encoder on both cores -> the worker's frame in flight finished, the vision lock
+  (bounded: or the worker kept parked, that frame left out of the turn, ``_hold_vision``) ->
   ``turn_faces`` over the window's frames (the tail the worker had not reached, bounded under load;
   only counted when faces do not reach the fusion, whose text-only answer came first) ->
   ``TurnPath.answer`` (fusion, policy) -> one ``TurnResult``; robot turns join the dialogue
