@@ -237,6 +237,8 @@ class TextSpeculator:
             log.debug("speculative run cancelled: %s", exc)
         finally:
             with self._cond:
+                if options.terminate:  # told to stop (under this lock) but it ended first: dropped,
+                    done = None  # as counted (superseded by a newer partial, or cancelled)
                 superseded = self._pending is not None  # a newer partial cancelled it (counted then)
                 self._running = self._running_turn = self._run_options = None
                 if done is not None:

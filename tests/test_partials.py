@@ -188,3 +188,37 @@ def stub_bundle(tmp_path_factory):
     from stubs.make_stub_bundle import make_stub_bundle
 
     return make_stub_bundle(tmp_path_factory.mktemp("stub"))
+
+
+def test_a_run_told_to_stop_that_ends_anyway_is_dropped_and_counted_once(default_bundle):
+    """A newer partial arrives while the run for the older one is on its last operator: the run
+    returns normally although told to stop. It is dropped (counted superseded once, never also
+    encoded), and the newer partial is encoded."""
+    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as eng:
+        spec = eng._speculator
+        real = eng._speculation_sessions
+        newer_sent: list[bool] = []
+
+        class LateStop:  # finishes its run after a newer partial has told it to stop
+            def __init__(self, inner):
+                self.inner = inner
+
+            def encode(self, ids, mask, run_options=None):
+                out = self.inner.encode(ids, mask, run_options)
+                if not newer_sent:
+                    newer_sent.append(True)
+                    eng.on_partial("I can't believe it")
+                    assert run_options.terminate
+                return out
+
+        def sessions():
+            made = real()
+            return type(made)(LateStop(made.text), made.fusion)
+
+        spec._make_sessions = sessions
+        eng.on_partial("I can't")
+        assert eng.wait_idle(60)
+        s = eng.stats()
+        r = eng.on_turn("I can't believe it", None, 1.0, duration=0.0)
+    assert (s.partials_received, s.partials_superseded, s.partials_encoded) == (2, 1, 1)
+    assert NoteCode.SPECULATIVE_TEXT in _codes(r)
