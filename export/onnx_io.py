@@ -101,8 +101,8 @@ def externalize_weights(bundle_dir: Path, record: GraphFile,
                         min_bytes: int = EXTERNAL_DATA_MIN_BYTES) -> GraphFile:
     """Move a large graph's weights into ``<file>.data`` beside it (ONNX external data) and return
     its updated record. onnxruntime maps that file, so the packed weights it builds replace the
-    originals instead of doubling them (measured: the paper-size int8 text encoder session 624 ->
-    353 MB); small graphs and graphs already split are returned as they are."""
+    originals instead of doubling them (docs/BENCHMARKS.md); small graphs and graphs already split
+    are returned as they are."""
     import onnx
 
     path = Path(bundle_dir) / record.file
