@@ -116,7 +116,6 @@ class VisionWorker:
         self.parked_in_flush = False  # ... at the encoder's, inside a batch of encodings
         self._park_lock = threading.Lock()  # a park's state changes and a turn's reading of it
         self._wants_faces = threading.Event()  # set by Pause.encode_queued: flush before parking
-        self._flushing = False  # (worker thread) encoding queued crops for the turn: do not park
         self._stream_reset = threading.Event()  # a turn ended: restart the speculation
         self._turn_near = threading.Event()  # a partial came: encode each crop at once until the turn
         self._stop = threading.Event()
@@ -144,7 +143,7 @@ class VisionWorker:
         if self._cores_free.is_set() or threading.get_ident() != self._ident:
             return
         if self._wants_faces.is_set():
-            if inside_flush or self._flushing:
+            if inside_flush:
                 return  # encoding the turn's queued crops: go on
             self._flush_for_turn()  # (lock held: the frame in flight is between detector stages)
         self.parks += 1
@@ -189,12 +188,9 @@ class VisionWorker:
                 and threading.get_ident() == self._ident)
 
     def _flush_for_turn(self) -> None:
-        """(Worker thread, lock held.) Encode every queued crop while the turn's text encoder runs."""
-        self._flushing = True
-        try:
-            self._safe(self.speculation.flush)
-        finally:
-            self._flushing = False
+        """(Worker thread, lock held.) Encode every queued crop while the turn's text encoder runs
+        (its encoder checkpoints go on: ``inside_flush``)."""
+        self._safe(self.speculation.flush)
 
     def add_listener(self, listener: VisionListener) -> None:
         """Call ``listener`` with a FrameVision after each frame the worker processes."""
