@@ -39,7 +39,7 @@ from ugotme.runtime.manifest import (DEFAULT_WEIGHTS_KEY, LABELS, ROLE_FACE, ROL
                                      DetectorConfig, FacePreprocess, GraphSpec, Manifest, TextConfig,
                                      sha256_file)
 
-from .default_weights import DEFAULT_FILE, minilm_dir
+from .default_weights import DEFAULT_FILE, FACE_SEED, minilm_dir
 from .onnx_io import ExportError, externalize_weights, require
 from .reference_preprocess import NEUTRAL_NORM_OPTION, REFERENCE_TEXT_REPLACEMENTS, reference_face_preprocess
 
@@ -357,10 +357,10 @@ def _load_source(opts: ExportOptions, meld: Optional[Path], tmp: Path) -> _Sourc
 def _face_encoder(opts: ExportOptions) -> tuple[torch.nn.Module, bool, str]:
     from .inception_resnet_v1 import InceptionResnetV1, load_face_encoder_weights
 
-    model = InceptionResnetV1()
     if opts.face_encoder_weights is None:
-        torch.manual_seed(0)
-        return model.eval(), False, "random InceptionResnetV1 (no face-encoder weights available offline)"
+        torch.manual_seed(FACE_SEED)  # before construction: the same random encoder as the default bundle's
+        return InceptionResnetV1().eval(), False, "random InceptionResnetV1 (no face-encoder weights available offline)"
+    model = InceptionResnetV1()
     load_face_encoder_weights(model, Path(opts.face_encoder_weights))
     return model.eval(), True, f"InceptionResnetV1 weights from {Path(opts.face_encoder_weights).name}"
 

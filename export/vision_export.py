@@ -303,12 +303,15 @@ INT8_FACE_COSINE = 0.98  # face encoder int8: smallest cosine similarity to the 
 INT8_FACE_MAX_ABS = 0.05  # face encoder int8: largest embedding element deviation (unit vectors)
 INT8_FACE_REL = 0.15  # face encoder int8: deviation at most 15 % of the median distance between inputs
 # Recipes (in words, node-name prefixes kept float, activation percentile or None for MinMax),
-# tried in order, the first that passes is kept. On the random BN-re-estimated encoder only the
-# second passes: rounding of the stem's activations grows most through the network (figures per
-# recipe in docs/BENCHMARKS.md).
+# tried in order (most int8 first), the first that passes is kept. On the seed-0 random
+# BN-re-estimated encoder the second passes: rounding of the stem's activations grows most through
+# the network. The third is for encoders whose outliers the percentile clips (another random
+# encoder failed the second and passed the third; figures per recipe in docs/BENCHMARKS.md).
 FACE_INT8_RECIPES: tuple[tuple[str, tuple[str, ...], float | None], ...] = (
     ("every convolution int8, MinMax ranges", (), None),
     ("the six stem convolutions kept float, 99.999th-percentile ranges", ("/conv2d_",), 99.999),
+    ("the six stem convolutions, repeat_1 and mixed_6a kept float, MinMax ranges",
+     ("/conv2d_", "/repeat_1/", "/mixed_6a/"), None),
 )
 # The percentile calibrator keeps every activation of every calibration input in memory, so it
 # sees at most this many (evenly spaced) inputs; memory and gate figures in docs/BENCHMARKS.md.

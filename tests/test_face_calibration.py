@@ -79,3 +79,19 @@ def test_int8_of_the_reestimated_encoder_is_judged_on_real_faces(tmp_path, sets)
     assert all(g.passed for g in gates) and "cameraman" in gates[0].inputs
     assert any(recipe in spec.notes for recipe, _, _ in FACE_INT8_RECIPES)
     assert (tmp_path / "face_encoder.int8.onnx").exists()
+
+
+@pytest.mark.slow
+def test_a_rejected_recipe_falls_through_to_the_next(tmp_path, sets, monkeypatch):
+    from ugotme.export import vision_export
+    first, _, third = vision_export.FACE_INT8_RECIPES
+    monkeypatch.setattr(vision_export, "FACE_INT8_RECIPES", (first, third))
+    torch.manual_seed(0)
+    model = InceptionResnetV1().eval()
+    reestimate_batchnorm(model, sets["fit"])
+    spec = vision_export.export_face_encoder(model, tmp_path, int8=True, calib_faces=None, real_faces=None,
+                                             trained=False, weights_source="random, BN re-estimated (test)")
+    # every convolution int8 fails the gate on this encoder; the stem, repeat_1 and mixed_6a kept float passes
+    assert spec.int8_status == "kept", spec.int8_status
+    assert third[0] in spec.notes and first[0] not in spec.notes
+    assert all(g.passed for g in spec.files["int8"].gates)
