@@ -219,7 +219,8 @@ def _shares(a: _CpuSnap, b: _CpuSnap, tids: dict[str, int]) -> dict[str, float]:
             out[f"thread {name} cores"] = cores
             named += cores
     out["other threads cores"] = out["server_process_cores"] - named  # onnxruntime pools, zmq I/O
-    for key in ("frames_received", "frames_decoded", "frames_strided", "frames_dropped", "frames_tail",
+    for key in ("frames_received", "frames_decoded", "frames_strided", "frames_strided_turn_end",
+                "frames_dropped", "frames_tail",
                 "decode_errors", "faces_found", "faces_reused", "faces_encoded_tail", "frames_parked",
                 "partials_received", "partials_encoded", "partials_hit", "partials_missed",
                 "partials_superseded", "partials_cancelled"):
@@ -432,7 +433,8 @@ def _rows(label: str, size: str, raw: dict[str, Any], options: StreamOptions) ->
             continue
         s = raw[phase]
         rows.append(value_row(f"{name}: frames decoded per s", "stream", s["decoded_fps"], "FPS", label,
-                              f"received {s['received_fps']:.1f}/s; strided {s.get('frames_strided', 0):.0f}, "
+                              f"received {s['received_fps']:.1f}/s; strided {s.get('frames_strided', 0):.0f} "
+                              f"({s.get('frames_strided_turn_end', 0):.0f} of them at turn ends), "
                               f"dropped {s.get('frames_dropped', 0):.0f}, at turn end {s.get('frames_tail', 0):.0f} "
                               f"over {s['wall_s']:.0f} s", **s))
         threads = ", ".join(f"{k[len('thread '):-len(' cores')]} {v:.2f}" for k, v in s.items()

@@ -117,7 +117,8 @@ class Engine:
                                  NeutralNormaliser(m.face), encode=self._faces_into_fusion,
                                  face_dim=int(m.graphs[ROLE_FACE].outputs[0].shape[-1]))
         speculation = Speculation(self._store, options.focus_every,
-                                  max_frames if options.frame_selection == "first" else None)
+                                  max_frames if options.frame_selection == "first" else None,
+                                  refine=options.focus_refine)
         self._neutral: dict[str, np.ndarray] = {}  # registered neutral faces by person
         self._hints = HintBoard(options.hint_tolerance)
         self._worker = VisionWorker(self._ring, self._store, speculation, self._hints, self._neutral.get,

@@ -59,6 +59,7 @@ class EngineOptions:
     encode_batch: int = 4  # face-encoder batch size
     worker: bool = True  # False: all vision work at the end of each turn (tests, ablation)
     focus_every: int = 10  # detect around the tracked speaker, the whole frame every n-th frame; 0/1: always whole
+    focus_refine: bool = True  # focused frames: O-Net alone on the speaker's last box first, the region if it misses
     warm_up: bool = True  # run each turn session once at its largest shapes before the first turn
     track_iou: float = 0.3  # IoU that keeps a face on the speaker track
     track_max_lost: int = 12  # frames without the speaker before the track is dropped

@@ -54,9 +54,11 @@ class VisionCounters:
     frames_decoded: int = 0
     decode_errors: int = 0
     frames_dropped: int = 0  # overwritten in the ring before or while being processed
-    frames_strided: int = 0
+    frames_strided: int = 0  # skipped, never used: by the worker's backlog rule or at a turn's end
+    frames_strided_turn_end: int = 0  # ... of them, the ended utterance's frames its turn's tail left out
     faces_found: int = 0  # processed frames with at least one speaker candidate
     frames_focused: int = 0  # frames the worker detected in the speaker's region only
+    frames_refined: int = 0  # ... of them, found by O-Net alone on the speaker's last box (focus_refine)
     faces_encoded_stream: int = 0  # faces the worker encoded speculatively while streaming
 
 
@@ -139,9 +141,11 @@ class FrameStore:
         return self._emb[ref.slot]
 
     # --- writing them ----------------------------------------------------------------------
-    def mark_strided(self, ref: FrameRef) -> None:
+    def mark_strided(self, ref: FrameRef, turn_end: bool = False) -> None:
+        """Skip ``ref`` for good (counted); ``turn_end``: left out by a turn's bounded tail."""
         self._set_status(ref, FrameStatus.STRIDED)
         self.counters.frames_strided += 1
+        self.counters.frames_strided_turn_end += int(turn_end)
 
     def _set_status(self, ref: FrameRef, status: FrameStatus) -> None:
         s = ref.slot

@@ -211,6 +211,42 @@ class FaceDetector:
         points[:, :, 1] = points[:, :, 1] * sy + y1
         return _face_boxes(boxes, points)
 
+    def refine(self, image: np.ndarray, box: tuple[float, float, float, float],
+               channel_order: str = BGR) -> Optional[FaceBox]:
+        """O-Net alone on ``box`` (the speaker's box in the previous frame): the face there now, or
+        None when O-Net's probability does not pass its threshold (or the box lies outside).
+
+        The focus mode's cheap step: the cascade's last stage applied to the squared box, as the
+        cascade applies it to R-Net's boxes, with the crop cut from the full-resolution image;
+        P-Net, R-Net and their pyramid are skipped. Full-frame coordinates, like ``detect``.
+        """
+        if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"image must be (H, W, 3) uint8, got {getattr(image, 'shape', None)}")
+        if not all(math.isfinite(v) for v in box) or box[2] <= box[0] or box[3] <= box[1]:
+            raise ValueError(f"box must be finite (x1, y1, x2, y2) with x2 > x1 and y2 > y1, got {box!r}")
+        if channel_order not in CHANNEL_ORDERS:
+            raise ValueError(f"channel_order {channel_order!r} not in {CHANNEL_ORDERS}")
+        h, w = image.shape[:2]
+        squared = bx.square(np.array([box], np.float32))
+        windows, valid = bx.crop_windows(squared, w, h)
+        if not valid[0]:
+            return None
+        r0, r1, c0, c1 = (int(v) for v in windows[0])
+        # the summed-area table of the crop's window only; boxes shifted into its coordinates by
+        # whole pixels, so the crop window is the one the full image would give
+        shift = np.array([c0, r0, c0, r0], np.float32)
+        integral = self._integral_of(image[r0:r1, c0:c1])
+        boxes, crops = self._crops(integral, squared - shift, c1 - c0, r1 - r0, self._onet.crop,
+                                   self._channels(channel_order))
+        if len(boxes) == 0:
+            return None
+        reg, marks, prob = self._onet.run(crops)
+        if not prob[0, 1] > self.config.thresholds[2]:
+            return None
+        boxes = np.concatenate([boxes[:, :4] + shift, prob[:, 1:2]], axis=1)
+        points = self._landmarks(boxes, marks)
+        return _face_boxes(bx.regress(boxes, reg, plus_one=True), points)[0]
+
     # --- stages -------------------------------------------------------------------------------
 
     def _downscale(self, image: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -308,13 +344,18 @@ class FaceDetector:
         keep = prob[:, 1] > cfg.thresholds[2]
         boxes = np.concatenate([boxes[keep, :4], prob[keep, 1:2]], axis=1)
         reg, marks = reg[keep], marks[keep]
-        bw = boxes[:, 2:3] - boxes[:, 0:1] + np.float32(1)
-        bh = boxes[:, 3:4] - boxes[:, 1:2] + np.float32(1)
-        points = np.stack([bw * marks[:, :5] + boxes[:, 0:1] - np.float32(1),
-                           bh * marks[:, 5:] + boxes[:, 1:2] - np.float32(1)], axis=2)
+        points = self._landmarks(boxes, marks)
         boxes = bx.regress(boxes, reg, plus_one=True)
         pick = bx.nms(boxes, boxes[:, 4], cfg.nms_onet, mode=bx.NMS_MIN)
-        return boxes[pick], points[pick].astype(np.float32)
+        return boxes[pick], points[pick]
+
+    @staticmethod
+    def _landmarks(boxes: np.ndarray, marks: np.ndarray) -> np.ndarray:
+        """(N, 5, 2) float32 landmark pixels from O-Net's (N, 10) box-relative output (facenet's)."""
+        bw = boxes[:, 2:3] - boxes[:, 0:1] + np.float32(1)
+        bh = boxes[:, 3:4] - boxes[:, 1:2] + np.float32(1)
+        return np.stack([bw * marks[:, :5] + boxes[:, 0:1] - np.float32(1),
+                         bh * marks[:, 5:] + boxes[:, 1:2] - np.float32(1)], axis=2).astype(np.float32)
 
     def _integral_of(self, image: np.ndarray) -> np.ndarray:
         h, w = image.shape[:2]

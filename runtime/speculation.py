@@ -15,7 +15,9 @@ face the worker saw after the previous turn.
   the last processed frame), MTCNN runs only in a region ``FOCUS_WIDTHS`` face widths wide around
   the speaker's box, for faces of at least ``FOCUS_MIN_FACE`` of its size, and on the whole frame
   every ``focus_every``-th processed frame and whenever the track is empty or lost, so a face
-  entering the scene is seen within ``focus_every`` frames.
+  entering the scene is seen within ``focus_every`` frames. With ``refine`` a focused frame first
+  runs O-Net alone on the speaker's last box (``FaceDetector.refine``, a tenth of the region's
+  cost); the region is searched only when O-Net does not find the face there.
 * ``speculate_limit``: at most that many faces are encoded per utterance (with "first" frame
   selection the later ones can never be selected).
 """
@@ -55,11 +57,13 @@ class Speculation:
     """The worker's running track, anchor and queue of crops to encode (see the module docstring).
     Not thread-safe: used under the vision worker's pause lock."""
 
-    def __init__(self, store: FrameStore, focus_every: int = 0, speculate_limit: Optional[int] = None) -> None:
+    def __init__(self, store: FrameStore, focus_every: int = 0, speculate_limit: Optional[int] = None,
+                 refine: bool = False) -> None:
         if focus_every < 0:
             raise ValueError(f"focus_every must be >= 0, got {focus_every}")
         self.store = store
         self.focus_every = focus_every  # 0 / 1: every frame is detected whole
+        self.refine = refine  # focused frames try O-Net on the speaker's last box before the region
         self.speculate_limit = speculate_limit
         self.track = SpeakerTrack(store.track_options)
         size = store.pre.size
@@ -94,14 +98,20 @@ class Speculation:
 
     def _detect(self, frame: DecodedFrame, track: Optional[SpeakerTrack]) -> list[FaceBox]:
         """Whole-frame detection, or (speaker tracked in the previous processed frame, not yet due
-        for a whole frame) detection in the speaker's region."""
+        for a whole frame) the speaker refined on its last box or detected in its region."""
         store = self.store
         if (track is not None and self.focus_every >= 2 and track.box is not None
                 and track.lost_frames == 0 and self._since_full < self.focus_every - 1):
-            region, min_face = focus_region(track.box, store.track_options.min_size)
-            self.focus = region
             self._since_full += 1
             store.counters.frames_focused += 1
+            if self.refine:
+                face = store.detector.refine(frame.image, track.box, frame.channel_order)
+                if face is not None and face.score >= store.track_options.min_confidence:  # else the track drops it
+                    store.counters.frames_refined += 1
+                    self.focus = track.box
+                    return [face]
+            region, min_face = focus_region(track.box, store.track_options.min_size)
+            self.focus = region
             return store.detector.detect_region(frame.image, region, min_face, frame.channel_order)
         self._since_full = 0
         self.focus = None

@@ -136,7 +136,7 @@ def _track_window(store: FrameStore, refs: list[FrameRef], req: TurnFaceRequest)
         keep = set(select_frames(len(todo), tail_limit, "uniform"))
         for i, ref in enumerate(todo):
             if i not in keep:
-                store.mark_strided(ref)
+                store.mark_strided(ref, turn_end=True)
         notes.append(Note(NoteCode.TAIL_FRAMES_SKIPPED, {"frames": len(todo) - len(keep)}))
         todo = [ref for i, ref in enumerate(todo) if i in keep]
     todo_index = {ref.index for ref in todo}

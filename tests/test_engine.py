@@ -385,6 +385,9 @@ def test_worker_strides_under_load_and_bounds_the_tail(face_bundle, face_jpegs):
         s = eng.stats()
         assert r.frames_in_window == 30 and r.used_faces
         assert s.frames_strided > 0 and s.frames_tail <= 1
+        # the frames the tail left out are counted as strided at the turn's end, and only those
+        skipped = [n.values["frames"] for n in r.notes if n.code == NoteCode.TAIL_FRAMES_SKIPPED]
+        assert s.frames_strided_turn_end == sum(skipped) <= s.frames_strided
         assert r.face_frames + r.frames_skipped == 30
 
 

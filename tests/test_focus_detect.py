@@ -79,6 +79,32 @@ def test_region_detection_edges(detector, scene_bgr):
         detector.detect_region(scene_bgr, (0.0, 0.0, 100.0, 100.0), 0.0, "BGR")
 
 
+def test_refine_follows_the_speaker_on_its_last_box(detector, scene_bgr):
+    """O-Net alone, fed each frame the box it found in the previous one, stays on the speaker
+    as the whole-frame cascade sees it (the picture drifting 4 px a frame)."""
+    speaker = centre_face(detector.detect(scene_bgr, "BGR"), scene_bgr.shape[1])
+    box = speaker.box
+    for i in range(1, 13):
+        frame = np.ascontiguousarray(np.roll(scene_bgr, 4 * i, axis=1))
+        found = detector.refine(frame, box, "BGR")
+        assert found is not None and found.score > 0.95
+        whole = centre_face(detector.detect(frame, "BGR"), frame.shape[1])
+        assert bx.iou_matrix(np.array([whole.box]), np.array([found.box]))[0, 0] > 0.85
+        assert np.abs(np.array(found.landmarks) - np.array(whole.landmarks)).max() < 8.0
+        box = found.box
+    # the same answer for RGB frames; nothing where there is no face
+    rgb = detector.refine(np.ascontiguousarray(scene_bgr[:, :, ::-1]), speaker.box, "RGB")
+    bgr = detector.refine(scene_bgr, speaker.box, "BGR")
+    assert rgb is not None and bgr is not None and rgb.box == pytest.approx(bgr.box, abs=1e-3)
+    assert detector.refine(scene_bgr, (0.0, 0.0, 120.0, 120.0), "BGR") is None  # background
+    assert detector.refine(scene_bgr, (-900.0, -900.0, -800.0, -800.0), "BGR") is None  # outside
+    for bad in ((10.0, 10.0, 10.0, 50.0), (0.0, 0.0, float("nan"), 5.0)):
+        with pytest.raises(ValueError):
+            detector.refine(scene_bgr, bad, "BGR")
+    with pytest.raises(ValueError):
+        detector.refine(scene_bgr, speaker.box, "BRG")
+
+
 def stream(eng: Engine, frames: list[bytes], t0: float = 0.0, seq0: int = 0) -> float:
     for i, f in enumerate(frames):
         eng.push_frame(f, t0 + i / FPS, seq0 + i)
@@ -86,8 +112,9 @@ def stream(eng: Engine, frames: list[bytes], t0: float = 0.0, seq0: int = 0) -> 
     return t0 + (len(frames) - 1) / FPS
 
 
-def test_worker_focuses_between_whole_frames(face_bundle, moving_jpegs):
-    with Engine.from_bundle(face_bundle, opts(vision_stride="off", focus_every=4)) as eng:
+@pytest.mark.parametrize("refine", [True, False])
+def test_worker_focuses_between_whole_frames(face_bundle, moving_jpegs, refine):
+    with Engine.from_bundle(face_bundle, opts(vision_stride="off", focus_every=4, focus_refine=refine)) as eng:
         end = stream(eng, moving_jpegs)
         focused = eng.stats().frames_focused
         r = eng.on_turn("It was great!", 0.0, end)
@@ -98,9 +125,30 @@ def test_worker_focuses_between_whole_frames(face_bundle, moving_jpegs):
         stream(eng, moving_jpegs)
         ref = eng.on_turn("It was great!", 0.0, end)
     assert ref.face_frames == 12 and ref.emotion in ref.probabilities
-    # same person, boxes a few px apart: the stub fusion's answer stays close
-    for lab, p in ref.probabilities.items():
-        assert r.probabilities[lab] == pytest.approx(p, abs=0.05)
+    # the same face in every frame, its box a few px from the whole-frame cascade's
+    assert [f.seq for f in r.faces_used] == [f.seq for f in ref.faces_used]
+    got, want = np.array([f.box for f in r.faces_used]), np.array([f.box for f in ref.faces_used])
+    assert np.diag(bx.iou_matrix(got, want)).min() > 0.8
+    side = float(np.mean(want[:, 2] - want[:, 0]))
+    assert np.abs((got - want).mean(axis=0)).max() < 0.05 * side  # no drift along the chain of refinements
+    if not refine:  # region boxes jitter around the cascade's: the stub fusion's answer stays close
+        for lab, p in ref.probabilities.items():
+            assert r.probabilities[lab] == pytest.approx(p, abs=0.05)
+
+
+def test_focused_frames_are_refined_unless_told_or_missed(face_bundle, moving_jpegs, monkeypatch):
+    def counts(**kw):
+        with Engine.from_bundle(face_bundle, opts(vision_stride="off", focus_every=4, **kw)) as eng:
+            end = stream(eng, moving_jpegs)
+            s = eng.stats()
+            r = eng.on_turn("It was great!", 0.0, end)
+        assert r.face_frames == 12 and r.frames_failed == 0
+        return s.frames_focused, s.frames_refined
+
+    assert counts() == (9, 9)  # every focused frame found by O-Net on the last box
+    assert counts(focus_refine=False) == (9, 0)  # the region searched instead
+    monkeypatch.setattr(FaceDetector, "refine", lambda self, image, box, order="BGR": None)
+    assert counts() == (9, 0)  # O-Net misses: the region is searched, the speaker still found
 
 
 def test_focus_off_detects_every_frame_whole(face_bundle, moving_jpegs):
