@@ -112,8 +112,8 @@ def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle
             finally:
                 depth[0] -= 1
 
-        def run_split(batch):
-            split_by.append(threading.current_thread().name)
+        def run_split(batch):  # on the worker's thread: whether the turn waits on this batch now
+            split_by.append((threading.current_thread().name, worker.turn_waits()))
             return real_split(batch)
 
         spec.flush = flush  # type: ignore[method-assign]
@@ -146,7 +146,10 @@ def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle
         # flushes never nest; held inside one (encoder) there is one, while a frame held in its
         # detector may meet the turn before it asks for its queued crops (none then)
         assert max_depth[0] == (1 if where == "encoder" else max_depth[0]) and max_depth[0] <= 1
-        assert ("ugotme-vision" in split_by) == partial  # only a batch a turn waits on is split
+        # only a batch a turn waits on is split by the worker: at once after a speculated text;
+        # without one only if the queued crops outlast the text encoder (timing: either may happen)
+        worker_splits = [waits for name, waits in split_by if name == "ugotme-vision"]
+        assert all(worker_splits) and (bool(worker_splits) if partial else True)
         assert eng.wait_idle(60)
         s = eng.stats()
     # a batch of the crops the turn asked for (encode_queued) goes on instead of parking
