@@ -198,7 +198,7 @@ class OrtStages:
         (``Speculation.process`` + ``flush`` over a frame ring) on ONE thread:
         decode, cascade at ``detect_max_side`` 640 (auto precision), speaker track, crop, neutral
         delta, face encoder (auto precision) in batches of ``batch``; once with every frame
-        detected whole, once with the engine's focus detection (``focus_every``). 25 FPS needs
+        detected whole, once with the engine's focus detection (``focus_every``, ``focus_refine``). 25 FPS needs
         <= 40 ms per frame on the worker's one core."""
         one = OrtStages(self.path, self.label, StageOptions(threads=1, plan=self.options.plan))
         det = one.detector("auto", ENGINE_DETECT_MAX_SIDE)
@@ -206,12 +206,12 @@ class OrtStages:
         face_prec = "int8" if "int8" in self.precisions(ROLE_FACE) else "fp32"
         enc = FaceEncoder(one.session(ROLE_FACE, face_prec), m.graphs[ROLE_FACE], max_batch=batch)
         frames = inputs.jpegs["1280x720"]
-        every = EngineOptions().focus_every
+        every, refine = EngineOptions().focus_every, EngineOptions().focus_refine
         for focus in (0, every):
             ring = FrameRing(capacity=4 * batch)
             store = FrameStore(ring, det, FacePreprocessor(m.face), enc, TrackOptions.from_config(m.face),
                                NeutralNormaliser(m.face))
-            spec = Speculation(store, focus_every=focus)
+            spec = Speculation(store, focus_every=focus, refine=refine)
             state = {"i": 0}
 
             def group() -> None:
@@ -228,7 +228,8 @@ class OrtStages:
             samples = time_calls(group, TimingPlan(plan.warmup, max(plan.min_runs, plan.runs // 4),
                                                    plan.min_runs, plan.max_seconds))
             focused = store.counters.frames_focused / max(1, state["i"])
-            how = (f"focus: speaker region, whole frame every {focus}th ({focused:.0%} focused)" if focus
+            how = (f"focus: speaker {'refined on its last box' if refine else 'region'}, whole frame every "
+                   f"{focus}th ({focused:.0%} focused)" if focus
                    else "every frame detected whole")
             yield latency_row(f"vision worker per frame, {'focus' if focus else 'whole frames'} (1 thread)",
                               "stage", [s / batch for s in samples], self.label,

@@ -20,7 +20,7 @@ Box = tuple[float, float, float, float]
 @dataclass(frozen=True)
 class FrameVision:
     """One processed frame: every detected face, the active speaker's index (None: no candidate)
-    and the region detection ran in (None: the whole frame)."""
+    and the region detection ran in (None: the whole frame; a refined frame: the box O-Net looked at)."""
 
     seq: int
     timestamp: float
