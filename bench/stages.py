@@ -206,7 +206,8 @@ class OrtStages:
         face_prec = "int8" if "int8" in self.precisions(ROLE_FACE) else "fp32"
         enc = FaceEncoder(one.session(ROLE_FACE, face_prec), m.graphs[ROLE_FACE], max_batch=batch)
         frames = inputs.jpegs["1280x720"]
-        every, refine = EngineOptions().focus_every, EngineOptions().focus_refine
+        engine = EngineOptions()
+        every, refine = engine.focus_every, engine.focus_refine
         for focus in (0, every):
             ring = FrameRing(capacity=4 * batch)
             store = FrameStore(ring, det, FacePreprocessor(m.face), enc, TrackOptions.from_config(m.face),

@@ -155,11 +155,7 @@ class FaceDetector:
           (left eye, right eye, nose, left and right mouth corner) as (x, y); largest box first.
           An image without faces gives [].
         """
-        if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            shape = getattr(image, "shape", None)
-            raise ValueError(f"image must be (H, W, 3) uint8, got {type(image).__name__} {shape}")
-        if channel_order not in CHANNEL_ORDERS:
-            raise ValueError(f"channel_order {channel_order!r} not in {CHANNEL_ORDERS}")
+        _check_image(image, channel_order)
         full_h, full_w = image.shape[:2]
         work, sx, sy = self._downscale(image)
         boxes, points = self._cascade(work, channel_order)
@@ -184,8 +180,7 @@ class FaceDetector:
         R-Net sees a handful of candidates. The region is shrunk with INTER_AREA to at most
         ``REGION_MAX_SIDE`` first (a near face need not be searched at full resolution).
         """
-        if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise ValueError(f"image must be (H, W, 3) uint8, got {getattr(image, 'shape', None)}")
+        _check_image(image)
         if not (math.isfinite(min_face_size) and min_face_size > 0):
             raise ValueError(f"min_face_size must be a positive number, got {min_face_size!r}")
         h, w = image.shape[:2]
@@ -220,12 +215,9 @@ class FaceDetector:
         cascade applies it to R-Net's boxes, with the crop cut from the full-resolution image;
         P-Net, R-Net and their pyramid are skipped. Full-frame coordinates, like ``detect``.
         """
-        if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise ValueError(f"image must be (H, W, 3) uint8, got {getattr(image, 'shape', None)}")
+        _check_image(image, channel_order)
         if not all(math.isfinite(v) for v in box) or box[2] <= box[0] or box[3] <= box[1]:
             raise ValueError(f"box must be finite (x1, y1, x2, y2) with x2 > x1 and y2 > y1, got {box!r}")
-        if channel_order not in CHANNEL_ORDERS:
-            raise ValueError(f"channel_order {channel_order!r} not in {CHANNEL_ORDERS}")
         h, w = image.shape[:2]
         squared = bx.square(np.array([box], np.float32))
         windows, valid = bx.crop_windows(squared, w, h)
@@ -380,6 +372,14 @@ class FaceDetector:
         crops = bx.area_resize_windows(integral, windows, size, size)  # (N, size, size, 3)
         out = np.empty((len(boxes), 3, size, size), np.float32)
         return boxes, self._normalise(crops[:, :, :, ch].transpose(0, 3, 1, 2), out)
+
+
+def _check_image(image: object, channel_order: Optional[str] = None) -> None:
+    """ValueError unless ``image`` is (H, W, 3) uint8 and ``channel_order`` (when given) is known."""
+    if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8, got {type(image).__name__} {getattr(image, 'shape', None)}")
+    if channel_order is not None and channel_order not in CHANNEL_ORDERS:
+        raise ValueError(f"channel_order {channel_order!r} not in {CHANNEL_ORDERS}")
 
 
 def _no_checkpoint() -> None:
