@@ -205,7 +205,7 @@ class TorchBaseline:
         with torch.no_grad():
             t_states = self.model.text_states(torch.from_numpy(ids), torch.from_numpy(mask)).numpy()
             t_emb = self.model.face_embeddings(torch.from_numpy(faces)).numpy()
-        o_states = TextEncoder(ours.session(ROLE_TEXT, "fp32"), m.graphs[ROLE_TEXT]).encode(ids, mask)
+        o_states = TextEncoder(ours.session(ROLE_TEXT, "fp32"), m.graphs[ROLE_TEXT], m.text).encode(ids, mask)
         o_emb = FaceEncoder(ours.session(ROLE_FACE, "fp32"), m.graphs[ROLE_FACE]).encode(faces)
         face_emb, face_mask = pad_faces(o_emb, m.fusion)
         o_logits = Fusion(ours.session(ROLE_FUSION, "fp32"), m.graphs[ROLE_FUSION], m.fusion).logits(

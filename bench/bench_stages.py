@@ -77,7 +77,8 @@ def test_text_encoder(benchmark, stages, stage_inputs, precision, tokens):
     _need(stages, ROLE_TEXT, precision)
     if tokens > stages.manifest.text.max_tokens:
         pytest.skip(f"bundle's max_tokens is {stages.manifest.text.max_tokens}")
-    enc = TextEncoder(stages.session(ROLE_TEXT, precision), stages.manifest.graphs[ROLE_TEXT])
+    enc = TextEncoder(stages.session(ROLE_TEXT, precision), stages.manifest.graphs[ROLE_TEXT],
+                      stages.manifest.text)
     ids = tokens_of_length(stages.tokenizer, stage_inputs.text, tokens)
     mask = np.ones_like(ids)
     _info(benchmark, stages, precision=precision, tokens=tokens)
@@ -96,7 +97,7 @@ def test_fusion(benchmark, stages, stage_inputs, precision):
     tokens = min(m.text.max_tokens, m.fusion.text_tokens)
     ids = stages.prompt_ids(stage_inputs.text)[-tokens:]
     ids2, mask2 = pad_batch([ids], tokens if m.fusion.padding == "exact" else None, m.text.pad_id)
-    states = TextEncoder(stages.session(ROLE_TEXT, "fp32"), m.graphs[ROLE_TEXT]).encode(ids2, mask2)
+    states = TextEncoder(stages.session(ROLE_TEXT, "fp32"), m.graphs[ROLE_TEXT], m.text).encode(ids2, mask2)
     frames = min(m.fusion.max_frames, m.face.max_frames)
     faces = stage_inputs.faces[np.arange(frames) % len(stage_inputs.faces)]
     emb = FaceEncoder(stages.session(ROLE_FACE, "fp32"), m.graphs[ROLE_FACE], max_batch=16).encode(faces)

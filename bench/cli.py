@@ -119,7 +119,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                         "(serve --record, --record-frames as given) into a temporary folder: rows "
                         "labelled '(record MODE)' beside the unrecorded ones")
     p.add_argument("--meld-dir", type=Path, default=None,
-                   help="MELD csv folder for real dialogue text (default $UGOTME_MELD_DIR or ../shared/data/meld)")
+                   help="MELD csv folder for real dialogue text (default $UGOTME_MELD_DIR, else "
+                        "../shared/data/meld from the working directory or the checkout)")
     p.add_argument("--server-log", type=Path, default=None, help="append the server process's log here")
     p.set_defaults(func=_run_cli)
 
@@ -319,7 +320,8 @@ def _bench_exact_view(bundle: Path, opts: BenchOptions, text: Any, stream_opts: 
                 "version": manifest.bundle_version, "variant": manifest.fusion.variant, "padding": "exact",
                 "untrained": manifest.untrained_components,
                 "view": "exact-padding view of the bundle above (same graphs; text padded to "
-                        f"{manifest.fusion.text_tokens} tokens, {manifest.fusion.max_frames} face slots)"}
+                        f"{manifest.fusion.text_tokens} tokens, {manifest.fusion.max_frames} face slots)",
+                "pad_states": manifest.text.pad_states}
         meta["bundles"][label] = info
         rows, raw = run_stream(view, label, text, stream_opts, opts.server_log)
         info["stream"] = {k: v for k, v in raw.items() if k != "turns"}

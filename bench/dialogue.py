@@ -1,7 +1,7 @@
 """Real dialogue text for the benchmarks: MELD dev transcripts when available.
 
 MELD is read from the user's folder (``--meld-dir``, ``$UGOTME_MELD_DIR``, else
-``../shared/data/meld`` from the working directory), never copied. Without it a few built-in
+``../shared/data/meld`` from the working directory, then from the checkout), never copied. Without it a few built-in
 dialogue lines (written for this project) stand in, and the report says so.
 """
 
@@ -52,7 +52,9 @@ class DialogueText:
 
 
 def resolve_meld_dir(meld_dir: Optional[Path] = None) -> Optional[Path]:
-    for cand in (meld_dir, os.environ.get(MELD_ENV), Path.cwd() / ".." / "shared" / "data" / "meld"):
+    beside = Path("..") / "shared" / "data" / "meld"
+    checkout = Path(__file__).resolve().parents[1]  # a source checkout's root (an installed wheel: no MELD there)
+    for cand in (meld_dir, os.environ.get(MELD_ENV), Path.cwd() / beside, checkout / beside):
         if cand and (Path(cand) / "dev_sent_emo.csv").is_file():
             return Path(cand).resolve()
     return None

@@ -182,7 +182,7 @@ class OrtStages:
         yield from self.vision_per_frame_rows(inputs)
 
         for precision in self.precisions(ROLE_TEXT):
-            enc_t = TextEncoder(self.session(ROLE_TEXT, precision), m.graphs[ROLE_TEXT])
+            enc_t = TextEncoder(self.session(ROLE_TEXT, precision), m.graphs[ROLE_TEXT], m.text)
             for t in self.options.text_lengths:
                 if t > m.text.max_tokens:
                     continue
@@ -251,7 +251,7 @@ class OrtStages:
         ids = self.prompt_ids(inputs.text)
         pad_to = min(m.text.max_tokens, m.fusion.text_tokens) if m.fusion.padding == "exact" else None
         ids2, mask2 = pad_batch([ids[-min(m.text.max_tokens, m.fusion.text_tokens):]], pad_to, m.text.pad_id)
-        states = TextEncoder(self.session(ROLE_TEXT, "fp32"), m.graphs[ROLE_TEXT]).encode(ids2, mask2)
+        states = TextEncoder(self.session(ROLE_TEXT, "fp32"), m.graphs[ROLE_TEXT], m.text).encode(ids2, mask2)
         self.release(ROLE_TEXT)
         face_enc = FaceEncoder(self.session(ROLE_FACE, "fp32"), m.graphs[ROLE_FACE], max_batch=16)
         frames = min(m.fusion.max_frames, m.face.max_frames)

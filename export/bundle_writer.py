@@ -201,7 +201,7 @@ def build_bundle(opts: ExportOptions) -> Manifest:
     if out.exists() and not opts.overwrite:
         raise BundleError(f"{out} exists; choose another --out or pass --overwrite to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    progress = _Progress(total=9)
+    progress = _Progress(total=10)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
         manifest = _build_into(tmp, opts, progress)
@@ -218,6 +218,7 @@ def _build_into(tmp: Path, opts: ExportOptions, progress: _Progress) -> Manifest
     from ugotme.runtime.text import Tokenizer
 
     from .fusion_export import text_int8_logit_gates, whole_forward_gates, export_fusion, keep_or_reject_int8
+    from .pad_states import measure_pad_states
     from .text_export import export_text_encoder
     from .tokenizer_export import export_tokenizer, meld_texts, tokens_per_word
     from .face_calibration import BN_NOTE, face_inputs, reestimate_batchnorm
@@ -279,6 +280,12 @@ def _build_into(tmp: Path, opts: ExportOptions, progress: _Progress) -> Manifest
         gates = text_int8_logit_gates(model, tmp / fusion_spec.files["fp32"].file, text_file,
                                       tmp / text_spec.files["int8"].file, rows, src.padding)
         keep_or_reject_int8(text_spec, tmp, text_spec.files["int8"].file, gates, "dynamic-per-channel")
+    progress.step("text encoder pad states")
+    pads = measure_pad_states(text_spec, tmp, text_cfg, rows, pad_to=cfg.text_max_tokens)
+    text_cfg = dataclasses.replace(text_cfg, pad_states=pads.mode)
+    for precision, gate in pads.gates.items():
+        text_spec.files[precision].gates.append(gate)
+    text_spec.notes = "; ".join(n for n in (text_spec.notes, pads.note) if n)
     graphs[ROLE_TEXT] = text_spec
     graphs[ROLE_FUSION] = fusion_spec
     for role, note in src.notes.items():

@@ -108,12 +108,20 @@ def externalize_weights(bundle_dir: Path, record: GraphFile,
     path = Path(bundle_dir) / record.file
     if record.data_file or path.stat().st_size < min_bytes:
         return record
+    from onnx.external_data_helper import set_external_data
+
     data_rel = str(Path(record.file).with_name(Path(record.file).name + ".data"))
-    model = onnx.load(str(path))
-    onnx.save(model, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
-              location=Path(data_rel).name, size_threshold=1024)
-    del model
     data = Path(bundle_dir) / data_rel
+    if data.exists():
+        raise ExportError(f"{data} exists already: the weights would be appended to it")
+    model = onnx.load(str(path))
+    # Marked here rather than by onnx.save(save_as_external_data=True), which refuses when a file
+    # of that name lies in the working directory (onnx 1.23 checks the location against the cwd).
+    for tensor in model.graph.initializer:
+        if tensor.HasField("raw_data") and len(tensor.raw_data) >= 1024:
+            set_external_data(tensor, Path(data_rel).name)
+    onnx.save(model, str(path))
+    del model
     data.chmod(path.stat().st_mode & 0o777)  # onnx creates it private; the bundle's files share one mode
     log.info("%s: weights in %s (%.1f MB)", record.file, data_rel, data.stat().st_size / 1e6)
     return dataclasses.replace(record, sha256=sha256_file(path), size_bytes=path.stat().st_size,

@@ -5,8 +5,10 @@ float32 = the Hugging Face model's ``last_hidden_state``. BERT-type models get z
 inside the wrapper. RoBERTa derives its position ids from input_ids (padding_idx + 1 + cumsum of
 non-pad tokens, so real tokens start at 2 and pads sit at position padding_idx); that arithmetic is
 traced into the graph, and the gates below run with padding (right and left) to prove it survives.
+The fused int8 graph turns the mask into a count of real keys from the left, so it takes right
+padding only (what ``runtime.text.pad_batch`` makes; ``runtime.text_encoder`` refuses other rows).
 
-int8: onnxruntime's transformer optimizer fuses attention/LayerNorm/GELU, then dynamic per-channel
+int8: onnxruntime's transformer optimizer fuses attention and GELU, then dynamic per-channel
 int8 (QInt8 weights). The int8 file is kept only if it passes its gate against fp32 on real MELD
 text; otherwise the file is deleted and ``GraphSpec.int8_status`` says why.
 """
@@ -246,11 +248,14 @@ def int8_gates(out: np.ndarray, ref: np.ndarray, mask: np.ndarray, what: str) ->
 def _fuse(fp32_path: Path, out_path: Path, *, num_heads: int, hidden_size: int) -> tuple[Path, str]:
     """ORT transformer fusion; returns the graph to quantize and what was fused ("" if none kept)."""
     import onnx
+    from onnxruntime.transformers.fusion_options import FusionOptions
     from onnxruntime.transformers.optimizer import optimize_model
 
+    options = FusionOptions("bert")
+    options.enable_skip_layer_norm = False  # slower than Add + LayerNormalization (sessions.SLOW_FUSIONS)
     try:
         opt = optimize_model(str(fp32_path), model_type="bert", num_heads=num_heads, hidden_size=hidden_size,
-                             opt_level=0)
+                             opt_level=0, optimization_options=options)
     except Exception as exc:  # noqa: BLE001 - the optimizer raises assorted types on graphs it does not know
         log.warning("transformer fusion failed (%s); quantizing the unfused graph", exc)
         return fp32_path, ""

@@ -159,7 +159,8 @@ class Engine:
         do not reach the fusion, its text-only answer is speculated too, on the turn path's fusion."""
         b, opt = self._bundle, self.options
         so = SessionOptions(intra_op_threads=opt.speculate_threads, allow_spinning=opt.allow_spinning)
-        text = TextEncoder(make_session(b.path / b.chosen[ROLE_TEXT].file, so), b.manifest.graphs[ROLE_TEXT])
+        text = TextEncoder(make_session(b.path / b.chosen[ROLE_TEXT].file, so), b.manifest.graphs[ROLE_TEXT],
+                           b.manifest.text)
         return SpeculationSessions(text, None if self._faces_into_fusion else self._turns.fusion)
 
     @classmethod

@@ -48,6 +48,13 @@ DEFAULT_WEIGHTS_RELPATH = "default_weights/vl2e_default.pt"
 GRAPH_ROLES: tuple[str, ...] = (ROLE_PNET, ROLE_RNET, ROLE_ONET, ROLE_FACE, ROLE_TEXT, ROLE_FUSION)
 
 PRECISIONS: tuple[str, ...] = ("fp32", "int8")
+# TextConfig.pad_states: "shared" = every pad position of a row gets the same hidden state in every
+# kept precision (measured at export against the padded run; RoBERTa: pads take position padding_idx
+# and are masked as keys), so the runtime runs a padded row as its real tokens plus one pad;
+# "positional" = pad states differ by position (BERT's absolute positions) or were not measured.
+PAD_STATES_SHARED = "shared"
+PAD_STATES_POSITIONAL = "positional"
+PAD_STATES: tuple[str, ...] = (PAD_STATES_SHARED, PAD_STATES_POSITIONAL)
 # Neutral normalisation modes (FacePreprocess.neutral_normalisation):
 #   "delta_first_face": the encoder sees scaled(face) - scaled(neutral), a float delta in [-2, 2];
 #   "uint8_wrap_delta_first_face": it sees scaled((face - neutral) mod 256), the uint8 subtraction
@@ -250,6 +257,7 @@ class TextConfig:
     mask_id: int
     hidden_size: int
     context_turns: int = 8
+    pad_states: str = PAD_STATES_POSITIONAL  # PAD_STATES; older bundles: not measured
     # Applied in order to every turn's text before the prompt is built (training, eval and runtime
     # alike: runtime.text.build_input_ids); [] = the text as given. Reference exports record the
     # paper's data code (export/reference_preprocess.py), our checkpoints what their training used.
@@ -351,6 +359,8 @@ class Manifest:
                                 f"{NEUTRAL_MODES}")
         if self.face.interpolation not in INTERPOLATION_NAMES:
             raise ManifestError(f"face.interpolation {self.face.interpolation!r} not in {INTERPOLATION_NAMES}")
+        if self.text.pad_states not in PAD_STATES:
+            raise ManifestError(f"text.pad_states {self.text.pad_states!r} not in {PAD_STATES}")
         for pair in self.text.text_replacements:
             if not pair[0]:
                 raise ManifestError(f"text.text_replacements: empty search string in {pair!r}")

@@ -11,6 +11,12 @@ import onnxruntime as ort
 log = logging.getLogger(__name__)
 
 
+# onnxruntime session-time fusions left off: its SkipLayerNormalization CPU kernel is slower than the
+# Add + LayerNormalization it replaces (docs/BENCHMARKS.md, "fourth round"); the exporter leaves that
+# fusion out of its offline pass for the same reason.
+SLOW_FUSIONS: tuple[str, ...] = ("SkipLayerNormFusion",)
+
+
 @dataclass(frozen=True)
 class SessionOptions:
     """Threading for one graph's session.
@@ -26,6 +32,7 @@ class SessionOptions:
     allow_spinning: bool = False
     spin_within_run: bool = False
     graph_optimization: str = "all"  # "all" | "extended" | "basic" | "disabled"
+    disabled_optimizers: tuple[str, ...] = SLOW_FUSIONS  # onnxruntime optimizer names
 
 
 _OPT_LEVELS = {
@@ -51,4 +58,5 @@ def make_session(path: Path, options: SessionOptions = SessionOptions()) -> ort.
     so.log_severity_level = 3
     log.debug("session %s: intra=%d inter=%d spin=%s within-run=%s", Path(path).name,
               so.intra_op_num_threads, so.inter_op_num_threads, spin, options.spin_within_run)
-    return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"],
+                                disabled_optimizers=list(options.disabled_optimizers))

@@ -77,7 +77,7 @@ class TurnPath:
         self.manifest = m
         self.bundle_version = bundle.version
         self.tokenizer = Tokenizer.from_bundle(bundle.path, m.text)
-        self.text = TextEncoder(bundle.sessions[ROLE_TEXT], m.graphs[ROLE_TEXT])
+        self.text = TextEncoder(bundle.sessions[ROLE_TEXT], m.graphs[ROLE_TEXT], m.text)
         self.fusion = Fusion(bundle.sessions[ROLE_FUSION], m.graphs[ROLE_FUSION], m.fusion)
         turns = context_turns if context_turns is not None else m.text.context_turns
         self.text_cfg = dataclasses.replace(m.text, context_turns=turns)
@@ -105,7 +105,7 @@ class TurnPath:
     def warm_up(self, face_embeddings: np.ndarray) -> None:
         """Run the text encoder and fusion once at their largest shapes (arenas sized now)."""
         m = self.manifest
-        ids = np.full((1, self.text_tokens), m.text.pad_id, np.int64)
+        ids = np.full((1, self.text_tokens), m.text.mask_id, np.int64)  # no pads: every position runs
         ids[0, 0], ids[0, -1] = m.text.bos_id, m.text.eos_id
         mask = np.ones_like(ids)
         states = self.text.encode(ids, mask)

@@ -186,7 +186,9 @@ def test_reference_checkpoint_without_opt_needs_the_neutral_norm_flag(reference_
 @pytest.mark.slow
 def test_reference_checkpoint_exports_in_exact_mode_matching_the_torch_reference(reference_ckpt, tmp_path):
     from ugotme.export.checkpoint import load_checkpoint
+    from ugotme.runtime.manifest import PAD_STATES_SHARED
     from ugotme.runtime.text import pad_batch
+    from ugotme.runtime.text_encoder import TextEncoder
 
     ckpt, text_dir = reference_ckpt
     out = tmp_path / "ref-bundle"
@@ -212,6 +214,12 @@ def test_reference_checkpoint_exports_in_exact_mode_matching_the_torch_reference
         ref = model(torch.from_numpy(ids), torch.from_numpy(faces), torch.from_numpy(fmask)).numpy()
     s = bundle.sessions
     states = s["text_encoder"].run(None, {"input_ids": ids, "attention_mask": tmask})[0]
+    # RoBERTa's pads share one state: the runtime runs 41 tokens instead of 256, same numbers.
+    assert m.text.pad_states == PAD_STATES_SHARED
+    assert all(any("one pad vs padded" in g.name and g.passed for g in f.gates)
+               for f in m.graphs["text_encoder"].files.values())
+    short = TextEncoder(s["text_encoder"], m.graphs["text_encoder"], m.text).encode(ids, tmask)
+    assert np.abs(short - states).max() <= 1e-6 * np.abs(states).max()
     emb = np.zeros((2, 100, 512), np.float32)
     emb[fmask == 1] = s["face_encoder"].run(None, {"faces": faces[fmask == 1]})[0]
     got = s["fusion"].run(None, {"text_states": states, "text_mask": tmask, "face_embeddings": emb,
