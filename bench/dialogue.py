@@ -1,8 +1,8 @@
 """Real dialogue text for the benchmarks: MELD dev transcripts when available.
 
 MELD is read from the user's folder (``--meld-dir``, ``$UGOTME_MELD_DIR``, else
-``../shared/data/meld`` from the working directory, then from the checkout), never copied. Without it a few built-in
-dialogue lines (written for this project) stand in, and the report says so.
+``../shared/data/meld`` from the working directory, then from the checkout), never copied. Without
+it a few built-in dialogue lines (written for this project) stand in, and the report says so.
 """
 
 from __future__ import annotations

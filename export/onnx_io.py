@@ -62,6 +62,14 @@ def max_abs_gate(name: str, actual: np.ndarray, expected: np.ndarray, threshold:
                       higher_is_better=False, passed=bool(value <= threshold), inputs=inputs)
 
 
+def relative_max_abs_gate(name: str, actual: np.ndarray, expected: np.ndarray, scale: float, threshold: float,
+                          inputs: str) -> GateRecord:
+    """max |actual - expected| / ``scale`` (metric ``max_abs_diff_relative``)."""
+    gate = max_abs_gate(name, np.asarray(actual) / scale, np.asarray(expected) / scale, threshold, inputs)
+    gate.metric = "max_abs_diff_relative"
+    return gate
+
+
 def agreement_gate(name: str, actual: np.ndarray, expected: np.ndarray, threshold: float,
                    inputs: str) -> GateRecord:
     """Share of rows whose argmax agrees (logits or probabilities, last axis)."""

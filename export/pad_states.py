@@ -19,7 +19,7 @@ from ugotme.runtime.sessions import SessionOptions, make_session
 from ugotme.runtime.text import pad_batch
 from ugotme.runtime.text_encoder import TextEncoder
 
-from .onnx_io import ExportError, max_abs_gate
+from .onnx_io import ExportError, relative_max_abs_gate
 
 log = logging.getLogger(__name__)
 
@@ -55,10 +55,9 @@ def measure_pad_states(spec: GraphSpec, bundle_dir: Path, text_cfg: TextConfig, 
         padded = TextEncoder(session, spec, full_cfg).encode(ids, mask)
         short = TextEncoder(session, spec, short_cfg).encode(ids, mask)
         scale = float(np.abs(padded).max()) or 1.0
-        gate = max_abs_gate(f"hidden_states {precision}, real tokens + one pad vs padded, all positions / "
-                            "max|padded|", short / scale, padded / scale, PAD_STATES_TOLERANCE,
-                            inputs=f"{what}; max|padded| {scale:.3g}")
-        gate.metric = "max_abs_diff_relative"
+        gate = relative_max_abs_gate(f"hidden_states {precision}, real tokens + one pad vs padded, all "
+                                     "positions / max|padded|", short, padded, scale, PAD_STATES_TOLERANCE,
+                                     inputs=f"{what}; max|padded| {scale:.3g}")
         gates[precision] = gate
         log.info("text_encoder %s pad states: short vs padded %.3g of max|states| (threshold %.3g)",
                  precision, gate.value, gate.threshold)

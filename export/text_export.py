@@ -27,7 +27,8 @@ from torch import nn
 
 from ugotme.runtime.manifest import ROLE_TEXT, GateRecord, GraphSpec, graph_signature
 
-from .onnx_io import ExportError, cosine_gate, export_onnx, graph_file, max_abs_gate, require, run_onnx
+from .onnx_io import (ExportError, cosine_gate, export_onnx, graph_file, max_abs_gate, relative_max_abs_gate,
+                      require, run_onnx)
 from .quantization import median_latency_ms, quantize_dynamic_int8
 
 log = logging.getLogger(__name__)
@@ -182,9 +183,8 @@ def parity_gates(out: np.ndarray, ref: np.ndarray, mask: np.ndarray, what: str) 
     inputs = f"{what}: shape {tuple(mask.shape)}, {int((mask == 0).sum())} pads"
     real = mask.astype(bool)
     scale = max(1.0, float(np.abs(ref).max()))
-    rel = max_abs_gate(f"hidden_states onnx fp32 vs torch, all positions / max|torch|, {what}",
-                       out / scale, ref / scale, FP32_TOLERANCE, inputs=inputs + f"; max|torch| {scale:.3g}")
-    rel.metric = "max_abs_diff_relative"
+    rel = relative_max_abs_gate(f"hidden_states onnx fp32 vs torch, all positions / max|torch|, {what}",
+                                out, ref, scale, FP32_TOLERANCE, inputs=inputs + f"; max|torch| {scale:.3g}")
     return [max_abs_gate(f"hidden_states onnx fp32 vs torch, real tokens, {what}", out[real], ref[real],
                          FP32_TOLERANCE, inputs=inputs), rel]
 
