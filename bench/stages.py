@@ -228,7 +228,7 @@ class OrtStages:
             plan = self.options.plan
             samples = time_calls(group, TimingPlan(plan.warmup, max(plan.min_runs, plan.runs // 4),
                                                    plan.min_runs, plan.max_seconds))
-            focused = store.counters.frames_focused / max(1, state["i"])
+            focused = spec.counters.frames_focused / max(1, state["i"])
             how = (f"focus: speaker {'refined on its last box' if refine else 'region'}, whole frame every "
                    f"{focus}th ({focused:.0%} focused)" if focus
                    else "every frame detected whole")

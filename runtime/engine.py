@@ -379,7 +379,8 @@ class Engine:
     def stats(self) -> EngineStats:
         """A snapshot of every stage's counters (plain ints: the worker need not stop)."""
         partials = self._speculator.counters() if self._speculator is not None else PartialCounters()
-        return EngineStats.merge(self._ring, self._store.counters, self._tally.snapshot(), self._hints,
+        return EngineStats.merge(self._ring, self._store.counters, self._worker.speculation.counters,
+                                 self._tally.snapshot(), self._hints,
                                  self._worker.running, self.manifest.untrained_components, partials,
                                  frames_parked=self._worker.parks)
 

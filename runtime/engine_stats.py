@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field
 
 from .frame_store import VisionCounters
 from .ring_buffer import FrameRing
+from .speculation import SpeculationCounters
 from .text_speculation import PartialCounters
 from .utterance_hint import HintBoard
 
@@ -43,7 +44,7 @@ class TurnTally:
 
 
 @dataclass
-class EngineStats(VisionCounters, TurnCounters, PartialCounters):
+class EngineStats(VisionCounters, SpeculationCounters, TurnCounters, PartialCounters):
     """Counters since start-up (a snapshot merged from each stage's own)."""
 
     frames_received: int = 0
@@ -57,10 +58,11 @@ class EngineStats(VisionCounters, TurnCounters, PartialCounters):
     untrained_components: list[str] = field(default_factory=list)
 
     @classmethod
-    def merge(cls, ring: FrameRing, vision: VisionCounters, turns: TurnCounters, hints: HintBoard,
-              worker_running: bool, untrained: list[str], partials: PartialCounters = PartialCounters(),
-              frames_parked: int = 0) -> "EngineStats":
-        return cls(**asdict(vision), **asdict(turns), **asdict(partials), frames_parked=frames_parked,
+    def merge(cls, ring: FrameRing, vision: VisionCounters, speculation: SpeculationCounters,
+              turns: TurnCounters, hints: HintBoard, worker_running: bool, untrained: list[str],
+              partials: PartialCounters = PartialCounters(), frames_parked: int = 0) -> "EngineStats":
+        return cls(**asdict(vision), **asdict(speculation), **asdict(turns), **asdict(partials),
+                   frames_parked=frames_parked,
                    frames_received=ring.received, frames_refused=ring.refused,
                    out_of_order_frames=ring.out_of_order, utterance_hints=hints.posted, hints_used=hints.used,
                    follow_on_turns=hints.follow_ons, worker_running=worker_running,

@@ -57,9 +57,6 @@ class VisionCounters:
     frames_strided: int = 0  # skipped, never used: by the worker's backlog rule or at a turn's end
     frames_strided_turn_end: int = 0  # ... of them, the ended utterance's frames its turn's tail left out
     faces_found: int = 0  # processed frames with at least one speaker candidate
-    frames_focused: int = 0  # frames the worker detected around the tracked speaker only (refined or its region)
-    frames_refined: int = 0  # ... of them, found by O-Net alone on the speaker's last box (focus_refine)
-    faces_encoded_stream: int = 0  # faces the worker encoded speculatively while streaming
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ face the worker saw after the previous turn.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Hashable, Optional
 
 import numpy as np
@@ -35,7 +36,7 @@ from .jpeg import DecodedFrame
 from .results import FaceBox
 from .ring_buffer import FrameRef
 
-__all__ = ["Speculation", "focus_region", "FOCUS_WIDTHS", "FOCUS_MIN_FACE"]
+__all__ = ["Speculation", "SpeculationCounters", "focus_region", "FOCUS_WIDTHS", "FOCUS_MIN_FACE"]
 
 FOCUS_WIDTHS = 3.0  # the focus region is this many face widths wide (and high), centred on the box
 FOCUS_MIN_FACE = 0.7  # ... for faces of at least this fraction of the box's side (no face shrinks 30 % a frame)
@@ -53,6 +54,15 @@ def focus_region(box: tuple[float, float, float, float], min_size: float
     return (cx - half, cy - half, cx + half, cy + half), min_face
 
 
+@dataclass
+class SpeculationCounters:
+    """The worker's speculation counts since start-up (owned by the Speculation)."""
+
+    frames_focused: int = 0  # frames the worker detected around the tracked speaker only (refined or its region)
+    frames_refined: int = 0  # ... of them, found by O-Net alone on the speaker's last box (focus_refine)
+    faces_encoded_stream: int = 0  # faces the worker encoded speculatively while streaming
+
+
 class Speculation:
     """The worker's running track, anchor and queue of crops to encode (see the module docstring).
     Not thread-safe: used under the vision worker's pause lock."""
@@ -66,6 +76,7 @@ class Speculation:
         self.refine = refine  # focused frames try O-Net on the speaker's last box before the region
         self.speculate_limit = speculate_limit
         self.track = SpeakerTrack(store.track_options)
+        self.counters = SpeculationCounters()
         size = store.pre.size
         self.anchor_face = np.zeros((3, size, size), np.float32)  # the anchor, preprocessed
         self._anchor: Optional[tuple[int, int]] = None  # (ring index, face index)
@@ -103,11 +114,11 @@ class Speculation:
         if (track is not None and self.focus_every >= 2 and track.box is not None
                 and track.lost_frames == 0 and self._since_full < self.focus_every - 1):
             self._since_full += 1
-            store.counters.frames_focused += 1
+            self.counters.frames_focused += 1
             if self.refine:
                 face = store.detector.refine(frame.image, track.box, frame.channel_order)
                 if face is not None and face.score >= store.track_options.min_confidence:  # else the track drops it
-                    store.counters.frames_refined += 1
+                    self.counters.frames_refined += 1
                     self.focus = track.box
                     return [face]
             region, min_face = focus_region(track.box, store.track_options.min_size)
@@ -144,7 +155,7 @@ class Speculation:
             neutral_key, neutral_face = self._anchor, self.anchor_face
         keys = [store.key(neutral_key, store.stored_face(s)) for s in slots]
         store.encode_slots(slots, keys, neutral_face)
-        store.counters.faces_encoded_stream += len(slots)
+        self.counters.faces_encoded_stream += len(slots)
         del self._pending[:len(take)]  # only now: wait_idle() watches pending
         return len(slots)
 
