@@ -215,7 +215,7 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
     meta["elapsed_s"] = time.monotonic() - t0
     targets = evaluate(rows, meta)
     meta["targets"] = targets
-    table = format_table(rows)
+    table = format_table(rows, meta["machine"])
     if opts.json_path:
         write_json(opts.json_path, rows, meta)
     if opts.plot_path:

@@ -11,7 +11,7 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-__all__ = ["machine_info", "load_average", "versions", "peak_rss_mb", "rss_mb", "largest_mappings"]
+__all__ = ["machine_info", "machine_line", "load_average", "versions", "peak_rss_mb", "rss_mb", "largest_mappings"]
 
 _DISTS = ("ugotme", "numpy", "onnxruntime", "opencv-python-headless", "tokenizers", "pyzmq", "torch",
           "transformers", "onnx", "facenet-pytorch")
@@ -46,7 +46,11 @@ def versions() -> dict[str, str]:
 
 
 def machine_info() -> dict[str, Any]:
-    """CPU model, logical cores (all and usable by this process), memory, OS, load averages."""
+    """CPU model, ISA flags and the int8 kernel onnxruntime picks there, logical cores (all and
+    usable by this process), memory, OS, load averages."""
+    from ugotme.runtime.cpu import this_cpu
+
+    cpu = this_cpu()
     try:
         usable = len(os.sched_getaffinity(0))
     except AttributeError:
@@ -58,9 +62,16 @@ def machine_info() -> dict[str, Any]:
                 mem_total = int(line.split()[1]) / 1024.0
     except (OSError, ValueError, IndexError):
         pass
-    return {"cpu_model": cpu_model(), "logical_cores": os.cpu_count() or 0, "usable_cores": usable,
+    return {"cpu_model": cpu_model(), "cpu_isa_flags": sorted(cpu.flags), "int8_kernel": cpu.kernel.value,
+            "int8_kernel_label": cpu.kernel.label, "logical_cores": os.cpu_count() or 0, "usable_cores": usable,
             "memory_mb": round(mem_total, 1), "platform": platform.platform(),
             "load_average_1_5_15": [round(x, 2) for x in load_average()]}
+
+
+def machine_line(info: dict[str, Any]) -> str:
+    """One line for a table header: where the figures below were measured."""
+    return (f"Measured on {info['cpu_model']}, {info['usable_cores']} usable cores, int8 kernel "
+            f"{info['int8_kernel_label']}; ISA flags: {' '.join(info['cpu_isa_flags']) or 'unknown'}")
 
 
 def _status_kb(pid: int, key: str) -> float:

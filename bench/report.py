@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
-from .machine import load_average
+from .machine import load_average, machine_line
 from .stats import Latency, summarise
 
 log = logging.getLogger(__name__)
@@ -98,10 +98,12 @@ def _fmt(v: Optional[float], digits: int = 2) -> str:
     return f"{v:.4f}"
 
 
-def format_table(rows: Sequence[Row]) -> str:
-    """A Markdown table: one line per row, grouped in the order given."""
-    head = ("| bundle | row | median | p95 | p99 | min | max | runs | unit | ratio | load | notes |\n"
-            "|---|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---|")
+def format_table(rows: Sequence[Row], machine: Optional[dict[str, Any]] = None) -> str:
+    """A Markdown table: one line per row, grouped in the order given; ``machine`` (machine_info):
+    a first line saying which CPU the figures belong to."""
+    head = (f"{machine_line(machine)}\n\n" if machine else "") + (
+        "| bundle | row | median | p95 | p99 | min | max | runs | unit | ratio | load | notes |\n"
+        "|---|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---|")
     lines = [head]
     for r in rows:
         if r.latency is not None:

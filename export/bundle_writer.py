@@ -34,6 +34,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
+from ugotme.runtime.cpu import this_cpu
 from ugotme.runtime.errors import UGotMeError
 from ugotme.runtime.manifest import (DEFAULT_WEIGHTS_KEY, LABELS, ROLE_FACE, ROLE_FUSION, ROLE_TEXT,
                                      DetectorConfig, FacePreprocess, GraphSpec, Manifest, TextConfig,
@@ -301,7 +302,7 @@ def _build_into(tmp: Path, opts: ExportOptions, progress: _Progress) -> Manifest
         created_utc=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         exporter_versions=exporter_versions() | src.versions, labels=list(LABELS), graphs=graphs,
         detector=DetectorConfig(), face=face_cfg, text=text_cfg,
-        fusion=fusion_cfg, extra_files={record.file: record.sha256},
+        fusion=fusion_cfg, extra_files={record.file: record.sha256}, export_cpu=this_cpu().record(),
         description=src.description + (f" UNTRAINED components: {', '.join(untrained)}." if untrained else "")
         + f" Real-text gates: {text_desc}.")
     manifest.validate()
@@ -317,9 +318,11 @@ def _final_check(tmp: Path, manifest: Manifest, progress: _Progress) -> None:
     precisions = ["fp32"] + (["auto"] if any("int8" in g.files for g in manifest.graphs.values()) else [])
     for precision in precisions:
         try:
-            open_bundle(tmp, BundleOptions(precision=precision))
+            bundle = open_bundle(tmp, BundleOptions(precision=precision))
         except ManifestError as exc:
             raise ExportError(f"the written bundle does not open in the runtime ({precision}): {exc}") from exc
+        if bundle.int8_fallbacks:  # a sample is a subset of a passed gate's inputs: this is our bug
+            raise ExportError(f"int8 self-check samples fail on the exporting CPU: {bundle.int8_fallbacks}")
 
 
 def _move_into_place(tmp: Path, out: Path, overwrite: bool) -> None:

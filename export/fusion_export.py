@@ -36,6 +36,7 @@ from ugotme.runtime.text import pad_batch
 
 from .onnx_io import ExportError, agreement_gate, export_onnx, graph_file, max_abs_gate, require, run_onnx
 from .quantization import quantize_dynamic_int8
+from .self_check_export import attach_self_check
 from .vl2e import VL2E
 
 log = logging.getLogger(__name__)
@@ -56,6 +57,7 @@ DYNAMIC_MAX_LOGIT_DEV = 0.05
 # ones agree more.
 INT8_AGREEMENT_MIN = 0.95
 INT8_MAX_PROB_DEV = 0.1
+SELF_CHECK_ROWS = 2  # rows of the int8 gate's inputs kept as the fusion's self-check sample
 
 
 def fusion_signature(vl2e: VL2E, padding: str) -> GraphSignature:
@@ -226,6 +228,11 @@ def _fusion_int8(spec: GraphSpec, bundle_dir: Path, fp32_file: Path, real: dict[
     gates = [agreement_gate("argmax fusion int8 vs fp32", got, ref, INT8_AGREEMENT_MIN, what),
              prob_gate("probabilities fusion int8 vs fp32", got, ref, INT8_MAX_PROB_DEV, what)]
     keep_or_reject_int8(spec, bundle_dir, INT8_FILE, gates, "dynamic-per-channel")
+    if "int8" in spec.files:
+        rows = min(SELF_CHECK_ROWS, len(real["text_states"]))
+        attach_self_check(spec, bundle_dir, {k: v[:rows] for k, v in real.items()}, "logits",
+                          [("probabilities fusion int8 vs fp32", "max_abs_prob_diff", INT8_MAX_PROB_DEV)],
+                          f"{rows} rows of: {what}")
 
 
 def keep_or_reject_int8(spec: GraphSpec, bundle_dir: Path, rel: str, gates: list[GateRecord],
@@ -236,8 +243,9 @@ def keep_or_reject_int8(spec: GraphSpec, bundle_dir: Path, rel: str, gates: list
                  g.name, g.metric, g.value, g.threshold)
     failed = [g for g in gates if not g.passed]
     if failed:
-        spec.files.pop("int8", None)
-        (Path(bundle_dir) / rel).unlink(missing_ok=True)
+        dropped = spec.files.pop("int8", None)
+        for path in (dropped.paths() if dropped is not None else {rel: ""}):  # its self-check sample too
+            (Path(bundle_dir) / path).unlink(missing_ok=True)
         spec.int8_status = "rejected: " + "; ".join(
             f"{g.name} {g.metric}={g.value:.4g} vs {g.threshold:.4g}" for g in failed)
         return

@@ -4,6 +4,11 @@ transformer MatMuls, and a latency probe.
 Static (calibrated) QDQ int8 is what makes the CNNs faster here; dynamic int8 quantizes
 activations at run time and is about 5x slower than fp32 on these convolutions (DESIGN.md 4), so
 it is never used for CNNs.
+
+Weights are 7-bit (``reduce_range``: -64..63) in both recipes, so that no int8 kernel onnxruntime
+picks can saturate: on AVX2 and AVX-512BW without VNNI its u8s8 GEMM sums pairs of u8 x s8 products
+in int16, and 2 x 255 x 127 overflows it while 2 x 255 x 64 does not (``runtime/cpu.py``).
+VNNI and AMX accumulate in int32 and lose only the eighth bit's precision (docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -23,6 +28,10 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from ugotme.runtime.sessions import SessionOptions, make_session
 
 log = logging.getLogger(__name__)
+
+# Weights quantized to 7 bits: the largest |int8 weight| either recipe writes is 64 (see above).
+REDUCE_RANGE = True
+MAX_ABS_INT8_WEIGHT = 64
 
 
 def fold_initializer_identities(model) -> int:
@@ -47,8 +56,8 @@ def fold_initializer_identities(model) -> int:
 
 
 def quantize_dynamic_int8(fp32_path: Path, int8_path: Path) -> None:
-    """Dynamic per-channel int8 of every MatMul with a constant weight (shared weights included:
-    ``fold_initializer_identities``). Raises whatever onnxruntime's quantizer raises."""
+    """Dynamic per-channel int8 (7-bit weights) of every MatMul with a constant weight (shared
+    weights included: ``fold_initializer_identities``). Raises whatever onnxruntime's quantizer raises."""
     import onnx
     from onnxruntime.quantization import quantize_dynamic
 
@@ -64,6 +73,7 @@ def quantize_dynamic_int8(fp32_path: Path, int8_path: Path) -> None:
         del model
         # DefaultTensorType: shape inference cannot type outputs of the fused com.microsoft ops.
         quantize_dynamic(str(source), str(int8_path), per_channel=True, weight_type=QuantType.QInt8,
+                         reduce_range=REDUCE_RANGE,
                          extra_options={"MatMulConstBOnly": True, "DefaultTensorType": onnx.TensorProto.FLOAT})
 
 
@@ -86,7 +96,7 @@ def quantize_static_qdq(fp32_path: Path, int8_path: Path, input_name: str,
     ``calibration``: real inputs in the graph's own layout and normalisation (each one run).
     ``preprocess`` runs onnxruntime's ``quant_pre_process`` first (shape inference and graph
     optimisation such as Conv+BatchNorm folding), which onnxruntime recommends before quantizing.
-    Weights are int8 per output channel (symmetric), activations uint8 (asymmetric): "U8S8".
+    Weights are int8 per output channel (symmetric, 7-bit), activations uint8 (asymmetric): "U8S8".
     Measured here (onnxruntime 1.32, InceptionResnetV1): with S8S8 QDQ onnxruntime leaves the
     residual Adds and the 53 convolutions that read them in float (no faster than fp32), while
     U8S8 QDQ fuses into 132 QLinearConv + 21 QLinearAdd and runs about 2.6x faster than fp32.
@@ -102,7 +112,7 @@ def quantize_static_qdq(fp32_path: Path, int8_path: Path, input_name: str,
         exclude = _nodes_named(source, keep_fp32_prefixes) if keep_fp32_prefixes else None
         quantize_static(
             str(source), str(int8_path), ArrayCalibrationReader(input_name, calibration),
-            quant_format=QuantFormat.QDQ, per_channel=per_channel,
+            quant_format=QuantFormat.QDQ, per_channel=per_channel, reduce_range=REDUCE_RANGE,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
             calibrate_method=CalibrationMethod.MinMax if percentile is None else CalibrationMethod.Percentile,
             nodes_to_exclude=exclude,

@@ -30,6 +30,7 @@ from ugotme.runtime.manifest import ROLE_TEXT, GateRecord, GraphSpec, graph_sign
 from .onnx_io import (ExportError, cosine_gate, export_onnx, graph_file, max_abs_gate, relative_max_abs_gate,
                       require, run_onnx)
 from .quantization import median_latency_ms, quantize_dynamic_int8
+from .self_check_export import attach_self_check
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +171,25 @@ def export_text_encoder(model: nn.Module, tokenizer_json: Path, bundle_dir: Path
         outcome = build_int8(path, bundle_dir / INT8_FILE, num_heads=int(cfg.num_attention_heads),
                              hidden_size=hidden, real=real)
         apply_int8_outcome(spec, bundle_dir, outcome)
+        if outcome.kept:
+            feeds = self_check_feeds(*real)
+            attach_self_check(spec, bundle_dir, feeds, "hidden_states",
+                              [("hidden_states int8 vs fp32 per real token", "cosine_min", INT8_COSINE_MIN),
+                               ("hidden_states int8 vs fp32 / max|fp32|", "max_abs_diff_relative",
+                                INT8_MAX_ABS_RELATIVE)],
+                              f"{feeds['input_ids'].shape[0]} real MELD texts, first "
+                              f"{feeds['input_ids'].shape[1]} tokens (no padding)")
     return spec
+
+
+def self_check_feeds(ids: np.ndarray, mask: np.ndarray, rows: int = 4, max_tokens: int = 48
+                     ) -> dict[str, np.ndarray]:
+    """The longest ``rows`` right-padded rows cut to their common real length (at most
+    ``max_tokens``): every position a real token, as the int8 gate measures."""
+    lengths = mask.sum(1)
+    take = np.sort(np.argsort(-lengths, kind="stable")[:rows])
+    n = int(min(int(lengths[take].min()), max_tokens))
+    return {"input_ids": ids[take, :n], "attention_mask": mask[take, :n]}
 
 
 def parity_gates(out: np.ndarray, ref: np.ndarray, mask: np.ndarray, what: str) -> list[GateRecord]:

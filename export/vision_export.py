@@ -28,6 +28,7 @@ from .mtcnn_nets import ONet, PNet, RNet, load_mtcnn_nets, weights_source
 from .mtcnn_torch import CascadeTrace, TorchMTCNN
 from .onnx_io import ExportError, export_onnx, graph_file, max_abs_gate, require, run_onnx
 from .quantization import paired_latency_ms, quantize_static_qdq, session_outputs
+from .self_check_export import attach_self_check
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +36,9 @@ FP32_TOL = 1e-4  # max abs difference, ONNX fp32 vs torch (issue 2, item 5)
 INT8_PROB_TOL = 0.05  # MTCNN int8: max abs face-probability deviation from fp32 on real inputs
 INT8_BOX_IOU = 0.9  # MTCNN int8: every fp32 face found again with IoU >= this, no extra faces
 INT8_SPEEDUP = 0.9  # MTCNN int8: kept only if its median latency is <= 0.9 x fp32's
+SELF_CHECK_PIXELS = 128 * 128  # P-Net self-check sample: one pyramid level at most this large
+SELF_CHECK_CROPS = 32  # R-/O-Net self-check sample: this many held-out crops
+SELF_CHECK_FACES = 4  # face encoder self-check sample: this many held-out real faces
 
 
 def graph_name(role: str, precision: str) -> str:
@@ -266,6 +270,20 @@ def _mtcnn_int8(bundle_dir: Path, specs: dict[str, GraphSpec], paths: dict[str, 
             gates.append(box_agreement_gate(f"{label}: cascade faces with int8 graph vs fp32 torch",
                                             cascade.detect(img)[0], ref_boxes[key], INT8_BOX_IOU, desc))
         _keep_or_reject(specs[role], bundle_dir, rel, gates)
+        if "int8" in specs[role].files:
+            sample = _mtcnn_sample(role, evals[role])
+            attach_self_check(specs[role], bundle_dir, {in_name: sample}, "prob",
+                              [("held-out real: face prob int8 vs fp32", "max_abs_diff", INT8_PROB_TOL)],
+                              f"{held_desc}: input {tuple(sample.shape)}")
+
+
+def _mtcnn_sample(role: str, evals: list[np.ndarray]) -> np.ndarray:
+    """A small self-check input from a graph's held-out gate inputs: P-Net's largest pyramid level
+    of at most ``SELF_CHECK_PIXELS`` (else its smallest), R-/O-Net's first crops."""
+    if role == ROLE_PNET:
+        small = [a for a in evals if a.shape[2] * a.shape[3] <= SELF_CHECK_PIXELS]
+        return max(small, key=lambda a: a.size) if small else min(evals, key=lambda a: a.size)
+    return np.concatenate(evals)[:SELF_CHECK_CROPS]
 
 
 def _calib_desc(role: str, arrays: list[np.ndarray]) -> str:
@@ -418,6 +436,10 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
                       f"{len(calib)} inputs of {calib_desc}")
         _keep_or_reject(spec, bundle_dir, rel8, gates8, last_try=k == len(FACE_INT8_RECIPES) - 1)
         if "int8" in spec.files:
+            attach_self_check(spec, bundle_dir, {in_name: real_faces[:SELF_CHECK_FACES]}, "embeddings",
+                              [("real: embeddings int8 vs fp32", "cosine_min", INT8_FACE_COSINE),
+                               ("real: embeddings int8 vs fp32", "max_abs_diff", INT8_FACE_MAX_ABS)],
+                              f"{SELF_CHECK_FACES} of {real_desc}")
             break
     if measure_speed:
         spec.notes += "; latency " + "; ".join(f"{k}: {v:.2f} ms/face" for k, v in face_encoder_latency(

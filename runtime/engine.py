@@ -189,6 +189,11 @@ class Engine:
     def untrained_components(self) -> list[str]:
         return list(self._bundle.manifest.untrained_components)
 
+    @property
+    def int8_fallbacks(self) -> list[str]:
+        """Graph roles whose int8 file failed its self-check on this CPU (their fp32 graph runs)."""
+        return self._bundle.int8_fallbacks
+
     def _check_open(self) -> None:
         if self._closed:
             raise EngineClosedError("the Engine is closed")
@@ -382,7 +387,9 @@ class Engine:
         return EngineStats.merge(self._ring, self._store.counters, self._worker.speculation.counters,
                                  self._tally.snapshot(), self._hints,
                                  self._worker.running, self.manifest.untrained_components, partials,
-                                 frames_parked=self._worker.parks)
+                                 frames_parked=self._worker.parks,
+                                 graph_precision={r: g.precision for r, g in self._bundle.chosen.items()},
+                                 int8_fallbacks=self._bundle.int8_fallbacks)
 
     def wait_idle(self, timeout: float = 10.0) -> bool:
         """Block until the worker has processed every frame pushed so far and every partial given

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import asdict, dataclass, field
+from typing import Optional, Sequence
 
 from .frame_store import VisionCounters
 from .ring_buffer import FrameRing
@@ -56,14 +57,19 @@ class EngineStats(VisionCounters, SpeculationCounters, TurnCounters, PartialCoun
     worker_running: bool = False
     frames_parked: int = 0  # frames the vision worker parked mid-way (at a checkpoint) for a turn
     untrained_components: list[str] = field(default_factory=list)
+    graph_precision: dict[str, str] = field(default_factory=dict)  # role -> precision loaded
+    int8_fallbacks: list[str] = field(default_factory=list)  # roles whose int8 failed its self-check here
 
     @classmethod
     def merge(cls, ring: FrameRing, vision: VisionCounters, speculation: SpeculationCounters,
               turns: TurnCounters, hints: HintBoard, worker_running: bool, untrained: list[str],
-              partials: PartialCounters = PartialCounters(), frames_parked: int = 0) -> "EngineStats":
+              partials: PartialCounters = PartialCounters(), frames_parked: int = 0,
+              graph_precision: Optional[dict[str, str]] = None,
+              int8_fallbacks: Sequence[str] = ()) -> "EngineStats":
         return cls(**asdict(vision), **asdict(speculation), **asdict(turns), **asdict(partials),
                    frames_parked=frames_parked,
                    frames_received=ring.received, frames_refused=ring.refused,
                    out_of_order_frames=ring.out_of_order, utterance_hints=hints.posted, hints_used=hints.used,
                    follow_on_turns=hints.follow_ons, worker_running=worker_running,
-                   untrained_components=list(untrained))
+                   untrained_components=list(untrained), graph_precision=dict(graph_precision or {}),
+                   int8_fallbacks=list(int8_fallbacks))

@@ -18,7 +18,7 @@ import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Union
+from typing import Any, Optional, Union
 
 from ugotme.strict_json import Rules, decode
 
@@ -153,6 +153,29 @@ class GateRecord:
 
 
 @dataclass
+class SelfCheck:
+    """A small sample of an int8 graph's gate inputs and the fp32 graph's outputs on them, rerun by
+    the runtime when it opens the graph: int8 kernels differ by CPU (``runtime/cpu.py``), so a gate
+    passed on the exporting CPU says nothing of another. ``gates``: the export gates' metrics and
+    thresholds, with the values measured on ``Manifest.export_cpu``."""
+
+    file: str  # .npz beside the graph: arrays "input/<name>" (the feeds) and "fp32/<output>"
+    sha256: str
+    output: str  # the output compared
+    gates: list[GateRecord] = field(default_factory=list)
+
+
+@dataclass
+class CpuRecord:
+    """The CPU a bundle's gates ran on (``runtime.cpu.CpuInfo.record``)."""
+
+    model: str
+    int8_kernel: str  # runtime.cpu.Int8Kernel value, e.g. "avx512_vnni", "avx2"
+    flags: list[str] = field(default_factory=list)  # the ISA flags of runtime.cpu.ISA_FLAGS it has
+    cores: int = 0
+
+
+@dataclass
 class GraphFile:
     """One graph file; large graphs keep their weights in ``data_file`` (ONNX external data, beside
     the graph), which onnxruntime maps instead of copying, so a session holds one copy of them."""
@@ -166,12 +189,15 @@ class GraphFile:
     data_file: str = ""  # the weights file named inside ``file``; "" when they are embedded
     data_sha256: str = ""
     data_size_bytes: int = 0
+    self_check: Optional[SelfCheck] = None  # int8 files: the sample rerun at load (older bundles: none)
 
     def paths(self) -> dict[str, str]:
-        """The files this graph is made of (relative path -> sha256)."""
+        """The files this graph is made of (relative path -> sha256), its self-check sample included."""
         out = {self.file: self.sha256}
         if self.data_file:
             out[self.data_file] = self.data_sha256
+        if self.self_check is not None:
+            out[self.self_check.file] = self.self_check.sha256
         return out
 
 
@@ -292,6 +318,7 @@ class Manifest:
     fusion: FusionConfig
     extra_files: dict[str, str] = field(default_factory=dict)  # relative path -> sha256
     description: str = ""
+    export_cpu: Optional[CpuRecord] = None  # where the export gates ran (older bundles: not recorded)
     format_version: int = FORMAT_VERSION
 
     @property

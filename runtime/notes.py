@@ -28,6 +28,7 @@ class NoteCode(enum.Enum):
     TAIL_FACES_LIMITED = "tail_faces_limited"
     SEGMENT_NEUTRAL = "segment_neutral"
     SPECULATIVE_TEXT = "speculative_text"
+    INT8_FALLBACK = "int8_fallback"
 
 
 _TEXT: dict[NoteCode, str] = {
@@ -46,6 +47,7 @@ _TEXT: dict[NoteCode, str] = {
                                  "{limit}): {used} of them, spread over the turn, were used",
     NoteCode.SEGMENT_NEUTRAL: "neutral face: the speaker's first face since the previous turn (segment)",
     NoteCode.SPECULATIVE_TEXT: "text encoded from an interim transcript while the person spoke (same prompt)",
+    NoteCode.INT8_FALLBACK: "int8 graphs failed their self-check on this CPU, fp32 runs instead: {graphs}",
 }
 
 

@@ -22,7 +22,7 @@ from .bundle import Bundle
 from .errors import TurnError
 from .fusion import Fusion, pad_faces, softmax
 from .manifest import LABELS, ROLE_FUSION, ROLE_TEXT, Manifest
-from .notes import Note
+from .notes import Note, NoteCode
 from .policy import ExpressionPolicy
 from .results import StageTimings, TurnResult, UsedFace
 from .text import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch, render
@@ -86,6 +86,9 @@ class TurnPath:
         self.policy = policy
         self.max_frames = max_frames
         self.text_tokens = min(m.text.max_tokens, m.fusion.text_tokens)
+        # every answer says when an int8 graph failed its self-check here (fp32 runs instead)
+        fallbacks = bundle.int8_fallbacks
+        self._load_notes = [Note(NoteCode.INT8_FALLBACK, {"graphs": ", ".join(fallbacks)})] if fallbacks else []
 
     def admit(self, text: object, speaker: object, from_robot: bool) -> Turn:
         """The turn as it may enter the dialogue context, or TurnError: well-formed text and speaker
@@ -162,5 +165,6 @@ class TurnPath:
             expression=answer.expression if answer else None, used_faces=face_frames > 0,
             face_frames=face_frames, frames_in_window=frames_in_window, frames_skipped=frames_skipped,
             from_robot=from_robot, bundle_version=self.bundle_version,
-            untrained_components=list(self.manifest.untrained_components), timings=timings, notes=notes,
+            untrained_components=list(self.manifest.untrained_components), timings=timings,
+            notes=notes + self._load_notes,
             frames_failed=frames_failed, faces_used=list(faces_used or ()), window=window)

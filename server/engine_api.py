@@ -50,6 +50,11 @@ class EngineLike(Protocol):
     @property
     def untrained_components(self) -> list[str]: ...
 
+    @property
+    def int8_fallbacks(self) -> list[str]:
+        """Graph roles whose int8 file failed its self-check on this CPU (fp32 runs instead)."""
+        ...
+
 
 def load_engine(bundle: Path, options: Any = None) -> EngineLike:
     """Build the runtime Engine from a bundle folder (imported here so the server module itself

@@ -176,3 +176,7 @@ class ObservedEngine:
     @property
     def untrained_components(self) -> list[str]:
         return list(self.engine.untrained_components)
+
+    @property
+    def int8_fallbacks(self) -> list[str]:
+        return list(self.engine.int8_fallbacks)

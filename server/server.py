@@ -146,6 +146,10 @@ class Server:
     def _log_start(self, where: str) -> None:
         log.info("serving bundle %s (%s mode; %s; %s)", self.engine.bundle_version, self.mode, where,
                  "CURVE" if self._curve else "no CURVE")
+        fallbacks = list(self.engine.int8_fallbacks)
+        if fallbacks:
+            log.warning("int8 graphs failed their self-check on this CPU, serving fp32 instead: %s "
+                        "(`ugotme check BUNDLE` shows the figures)", ", ".join(fallbacks))
         untrained = list(self.engine.untrained_components)
         if untrained:
             log.warning("UNTRAINED components in this bundle: %s. Emotions are NOT meaningful until "
@@ -192,7 +196,7 @@ class Server:
                       mode=self.mode, bundle_version=self.engine.bundle_version, labels=list(LABELS),
                       untrained_components=list(self.engine.untrained_components),
                       frame_formats=list(FRAME_FORMATS), max_message_bytes=self.options.max_message_bytes,
-                      secure=self._curve is not None)
+                      secure=self._curve is not None, int8_fallbacks=list(self.engine.int8_fallbacks))
 
     def snapshot(self) -> dict[str, Any]:
         """The Stats fields (without id), e.g. for an in-process caller in compat mode."""

@@ -68,6 +68,10 @@ class FakeEngine:
     def untrained_components(self) -> list[str]:
         return list(self._untrained)
 
+    @property
+    def int8_fallbacks(self) -> list[str]:
+        return []
+
     def push_frame(self, data, timestamp: float, seq: int, fmt: str = "jpeg",
                    width: Optional[int] = None, height: Optional[int] = None) -> None:
         fmt = normalise_format(fmt)  # raises FrameDecodeError for an unknown format

@@ -51,3 +51,48 @@ def test_fold_lets_every_use_of_a_shared_weight_be_quantized(tmp_path):
     got = make_session(out).run(None, {"x": x})[0]
     want = (x @ w) @ w
     assert np.max(np.abs(got - want)) < 0.05 * np.max(np.abs(want))
+
+
+def _int8_weights(model) -> list[np.ndarray]:
+    return [numpy_helper.to_array(i) for i in model.graph.initializer if i.data_type == TensorProto.INT8
+            and len(i.dims) >= 2]
+
+
+def test_int8_weights_are_seven_bit_so_no_kernel_can_saturate(tmp_path):
+    """AVX2 and AVX-512BW sum u8 x s8 pairs in int16: 2 x 255 x 127 overflows it, 2 x 255 x 64 does
+    not. Full-range weights and activations are where 8-bit weights go wrong there (13.6 % of
+    max|y| on one MatMul, measured on an AMD EPYC Zen 3)."""
+    from ugotme.export.quantization import MAX_ABS_INT8_WEIGHT
+
+    rng = np.random.default_rng(0)
+    w = rng.uniform(-1, 1, (256, 256)).astype(np.float32)
+    graph = helper.make_graph([helper.make_node("MatMul", ["x", "W"], ["y"])], "full_range",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["m", 256])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["m", 256])],
+                              [numpy_helper.from_array(w, "W")])
+    src, out = tmp_path / "full.onnx", tmp_path / "full.int8.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(src))
+    quantize_dynamic_int8(src, out)
+    weights = _int8_weights(onnx.load(str(out)))
+    assert weights and max(int(np.abs(q.astype(np.int32)).max()) for q in weights) <= MAX_ABS_INT8_WEIGHT
+    x = rng.uniform(0, 1, (16, 256)).astype(np.float32)
+    got = make_session(out).run(None, {"x": x})[0]
+    want = x @ w
+    assert np.max(np.abs(got - want)) < 0.03 * np.max(np.abs(want))
+
+
+def test_static_qdq_weights_are_seven_bit_too(tmp_path):
+    from ugotme.export.quantization import MAX_ABS_INT8_WEIGHT, quantize_static_qdq
+
+    rng = np.random.default_rng(1)
+    w = rng.uniform(-1, 1, (8, 3, 3, 3)).astype(np.float32)
+    graph = helper.make_graph([helper.make_node("Conv", ["x", "W"], ["y"], pads=[1, 1, 1, 1])], "conv",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 16, 16])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 8, 16, 16])],
+                              [numpy_helper.from_array(w, "W")])
+    src = tmp_path / "conv.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(src))
+    calib = [rng.uniform(-1, 1, (1, 3, 16, 16)).astype(np.float32) for _ in range(6)]
+    out = quantize_static_qdq(src, tmp_path / "conv.int8.onnx", "x", calib)
+    weights = _int8_weights(onnx.load(str(out)))
+    assert weights and max(int(np.abs(q.astype(np.int32)).max()) for q in weights) <= MAX_ABS_INT8_WEIGHT

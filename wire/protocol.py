@@ -188,6 +188,7 @@ class Info(Message):
     frame_formats: list[str]
     max_message_bytes: int
     secure: bool  # CURVE on the server's sockets
+    int8_fallbacks: Optional[list[str]] = None  # graphs whose int8 failed its self-check there; additive
 
 
 @dataclass
