@@ -119,29 +119,33 @@ def run(args: argparse.Namespace) -> int:
 
 
 def summary(manifest, out: Path, seconds: float) -> str:
-    """One screen: each graph's files, sizes and gates, the tokenizer and the total."""
+    """One screen: each graph's files (weights and self-check sample included), sizes and gates,
+    the tokenizer, and the total of every file in the bundle folder."""
     lines = [f"bundle {manifest.bundle_name}@{manifest.bundle_version} -> {out} ({seconds:.0f} s)"]
-    total = 0
+
+    def size(rel: str) -> int:
+        return (out / rel).stat().st_size if (out / rel).is_file() else 0
+
     for role, g in manifest.graphs.items():
         for prec, f in g.files.items():
-            total += f.size_bytes
             passed = sum(x.passed for x in f.gates)
-            lines.append(f"  {role:13s} {prec:4s} {f.size_bytes / 1e6:8.1f} MB  gates {passed}/{len(f.gates)} pass"
-                         f"  {'trained' if g.trained else 'UNTRAINED'}")
+            check = " + self-check" if f.self_check is not None else ""
+            lines.append(f"  {role:13s} {prec:4s} {sum(size(r) for r in f.paths()) / 1e6:8.1f} MB  gates "
+                         f"{passed}/{len(f.gates)} pass{check}  {'trained' if g.trained else 'UNTRAINED'}")
         if "int8" not in g.files and g.int8_status != "not built":
             lines.append(f"  {role:13s} int8 {g.int8_status[:90]}")
     for rel in manifest.extra_files:
-        size = (out / rel).stat().st_size if (out / rel).is_file() else 0
-        total += size
-        lines.append(f"  {rel:18s} {size / 1e6:8.1f} MB  {manifest.text.tokenizer_source[:70]}")
+        lines.append(f"  {rel:18s} {size(rel) / 1e6:8.1f} MB  {manifest.text.tokenizer_source[:70]}")
     f = manifest.fusion
     lines.append(f"  fusion: {f.variant} variant, {f.padding} padding, {f.text_tokens} tokens / {f.max_frames} "
                  f"frames" + (f", {sum(g.passed for g in f.agreement_gates)}/{len(f.agreement_gates)} "
                               "agreement gates pass" if f.agreement_gates else ""))
     failed = [f"{role}: {x.name}" for role, g in manifest.graphs.items() for fl in g.files.values()
               for x in fl.gates if not x.passed]
-    lines.append(f"  total {total / 1e6:.1f} MB; " + ("all gates pass" if not failed else
-                                                       f"FAILED gates: {'; '.join(failed)}"))
+    total = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    lines.append(f"  total {total / 1e6:.1f} MB in {sum(1 for p in out.rglob('*') if p.is_file())} files; "
+                 + ("all gates pass" if not failed else f"FAILED gates: {'; '.join(failed)}"))
     if manifest.untrained_components:
-        lines.append(f"  UNTRAINED: {', '.join(manifest.untrained_components)} (the server says so in every reply)")
+        lines.append(f"  UNTRAINED: {', '.join(manifest.untrained_components)} (marked in the manifest; "
+                     "`ugotme serve` logs whether each is used for the answers)")
     return "\n".join(lines)

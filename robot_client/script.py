@@ -17,8 +17,11 @@ dialogue; ``direction_deg``: the sound direction the robot's microphones reporte
 ``partial``: an interim transcript of the utterance being spoken, delivered at ``at`` (sent as the
 native ``turn_partial``; the server may encode it speculatively; the final turn follows).
 Lines are decoded strictly (``ugotme.strict_json``: known keys, exact JSON types, ints accepted for
-numbers). A human turn's start (``at - duration``, :attr:`ScriptTurn.start`) is when the robot client sends
-the native ``utterance_start`` hint, as a VAD would (RobotClient ``utterance_hints``).
+numbers); ``end``, ``start`` and ``from_robot`` (the names `ugotme infer` reads) are accepted for
+``at``, ``at - duration`` and ``robot`` (README: "Turns files"; ``ugotme/turns_file.py`` reads the
+lines: UTF-8, a byte-order mark skipped, errors naming FILE:LINE). A human turn's start
+(``at - duration``, :attr:`ScriptTurn.start`) is when the robot client sends the native
+``utterance_start`` hint, as a VAD would (RobotClient ``utterance_hints``).
 """
 
 from __future__ import annotations
@@ -30,8 +33,10 @@ from pathlib import Path
 from typing import Callable, Iterator, Optional, TextIO
 
 from ugotme.strict_json import decode
+from ugotme.turns_file import json_lines, rename_keys
 
 DEFAULT_DURATION_S = 2.0
+ALIASES = {"end": "at", "from_robot": "robot"}  # `ugotme infer`'s names for the same keys
 
 
 class ScriptError(ValueError):
@@ -71,6 +76,24 @@ def parse_line(line: str, where: str = "line") -> Optional[ScriptTurn]:
         raise ScriptError(f"{where}: not JSON: {exc}") from exc
     if not isinstance(obj, dict):
         raise ScriptError(f"{where}: expected an object")
+    return parse_object(obj, where)
+
+
+def parse_object(obj: dict, where: str) -> ScriptTurn:
+    """One script line's JSON object -> ScriptTurn (raises ScriptError naming ``where``). ``end``
+    and ``from_robot`` are read as ``at`` and ``robot``; ``start`` as ``duration = at - start``."""
+    obj = rename_keys(obj, ALIASES, where, ScriptError)
+    if "start" in obj:
+        start = obj.pop("start")
+        if "duration" in obj:
+            raise ScriptError(f"{where}: give 'start' or 'duration', not both")
+        at = obj.get("at")
+        for key, value in (("start", start), ("at", at)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ScriptError(f"{where}: '{key}' must be a number of seconds, got {value!r}")
+        obj["duration"] = at - start
+    if "person_id" in obj:
+        raise ScriptError(f"{where}: 'person_id' is read by `ugotme infer` only")
     turn = decode(ScriptTurn, obj, where, ScriptError)  # strict: known keys, exact types
     if not (math.isfinite(turn.at) and turn.at >= 0 and math.isfinite(turn.duration) and turn.duration >= 0):
         raise ScriptError(f"{where}: 'at' and 'duration' must be finite and >= 0")
@@ -83,11 +106,7 @@ def parse_line(line: str, where: str = "line") -> Optional[ScriptTurn]:
 
 def load_script(path: Path) -> list[ScriptTurn]:
     """All turns of a script file, sorted by time."""
-    turns = []
-    for no, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), 1):
-        turn = parse_line(line, f"{path}:{no}")
-        if turn is not None:
-            turns.append(turn)
+    turns = [parse_object(obj, f"{path}:{no}") for no, obj in json_lines(path, ScriptError)]
     return sorted(turns, key=lambda t: t.at)
 
 

@@ -27,6 +27,8 @@ from typing import Optional, TextIO
 import cv2
 import numpy as np
 
+from ugotme import cli_args
+
 from .active_speaker import choose_active
 from .bundle import BundleOptions, open_graphs
 from .errors import FrameDecodeError, UGotMeError
@@ -58,9 +60,14 @@ def read_image(path: Path) -> np.ndarray:
     """An image file -> (H, W, 3) uint8 BGR. JPEG goes through jpeg.decode_frame; other formats
     OpenCV reads (PNG, BMP, ...). Raises FrameDecodeError (or OSError for an unreadable file)."""
     data = Path(path).read_bytes()
+    if not data:
+        raise FrameDecodeError("empty file (0 bytes)")
     if data[:2] == b"\xff\xd8":
         return decode_frame(data, FORMAT_JPEG).image
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error as exc:
+        raise FrameDecodeError(f"not an image OpenCV can read ({len(data)} bytes): {exc.msg}") from exc
     if image is None:
         raise FrameDecodeError(f"not an image OpenCV can read ({len(data)} bytes)")
     return image
@@ -109,13 +116,6 @@ def run(options: DetectOptions, out: Optional[TextIO] = None, err: Optional[Text
     return EXIT_OK
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
 def _run_args(args: argparse.Namespace) -> int:
     return run(DetectOptions(bundle=Path(args.bundle), images=tuple(Path(p) for p in args.images),
                              detect_max_side=args.detect_max_side, threads=args.threads,
@@ -126,14 +126,15 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     """Add the `detect` subcommand."""
     p = sub.add_parser("detect", help="detect faces (MTCNN) in image files; one JSON line per image",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("--bundle", required=True, help="bundle folder (only its MTCNN graphs are loaded)")
+    p.add_argument("--bundle", type=cli_args.existing_dir, required=True,
+                   help="bundle folder (only its MTCNN graphs are loaded)")
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files (JPEG, PNG, ...)")
-    p.add_argument("--detect-max-side", type=_positive_int, default=None, metavar="PX",
+    p.add_argument("--detect-max-side", type=cli_args.positive_int, default=None, metavar="PX",
                    help="detect on a copy shrunk to this longer side and map boxes back: faster "
                         "(about 2.7x at 640 for a 1280x720 frame) but the smallest face found grows "
                         "by the same factor (20 px -> 40 px); default: full resolution")
-    p.add_argument("--threads", type=_positive_int, default=2,
-                   help="onnxruntime intra-op threads per graph (default 2)")
+    p.add_argument("--threads", type=cli_args.positive_int, default=2,
+                   help="onnxruntime intra-op threads per graph")
     p.add_argument("--precision", choices=("auto", "fp32", "int8"), default="auto",
                    help="graph precision: auto takes int8 where the bundle kept it")
     p.set_defaults(func=_run_args)

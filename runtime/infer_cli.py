@@ -1,11 +1,13 @@
 """`ugotme infer`: run a recorded clip with timed dialogue turns through the Engine.
 
 The turns file holds JSON lines ``{"text": ..., "start": s, "end": s, "speaker"?: ..., "from_robot"?:
-bool, "person_id"?: ...}`` with times in seconds of the video's clock (frame i is at i / fps). Frames
-are fed in order (JPEG-encoded as the robot's camera sends them, or raw bgr8), and each turn is
-answered once every frame up to its end has been fed, in order of turn end (``feed.feed``: the
-input path `ugotme replay` shares). One JSON line per turn
-is printed to stdout: the TurnResult as a dict (an invalid turn prints ``{"line": n, "error": ...}``).
+bool, "person_id"?: ...}`` with times in seconds of the video's clock (frame i is at i / fps);
+``duration`` may stand for ``start`` (start = end - duration); blank lines and ``#`` comments are
+skipped (README: "Turns files"). The whole file is checked before the bundle loads: a malformed
+line is refused naming FILE:LINE. Frames are fed in order (JPEG-encoded as the robot's camera sends
+them, or raw bgr8), and each turn is answered once every frame up to its end has been fed, in order
+of turn end (the input path `ugotme replay` shares). One JSON line per turn is printed to stdout:
+the turn's result (a turn the engine refuses prints ``{"line": n, "error": ...}``).
 """
 
 from __future__ import annotations
@@ -17,6 +19,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Optional, TextIO
+
+from ugotme import cli_args
+from ugotme.turns_file import TurnsFileError, json_lines, rename_keys
 
 from .feed import FeedItem, FrameInput, TurnInput, TurnOutcome, feed
 
@@ -38,21 +43,34 @@ class InferOptions:
     neutral_anchor: str = "window"
 
 
+TURN_KEYS = frozenset({"text", "start", "end", "speaker", "from_robot", "person_id", "duration"})
+ALIASES = {"at": "end", "robot": "from_robot"}  # the robot script's names for the same keys
+ROBOT_ONLY = frozenset({"reset", "direction_deg", "partial"})  # what only `ugotme robot` plays
+
+
 def read_turns(path: Path) -> list[tuple[int, dict[str, Any]]]:
-    """(line number, turn dict) for every non-empty line, sorted by end time (stable)."""
+    """(line number, turn dict) for every turn line, sorted by end time (stable). Raises
+    TurnsFileError naming FILE:LINE for a line that is not a turn (text, end, and start or
+    duration, as numbers), OSError for an unreadable file."""
     turns = []
-    for n, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            item = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}:{n}: not JSON: {exc}") from exc
-        if not isinstance(item, dict) or "text" not in item or "end" not in item:
-            raise ValueError(f"{path}:{n}: a turn needs at least 'text' and 'end'")
-        unknown = set(item) - {"text", "start", "end", "speaker", "from_robot", "person_id", "duration"}
+    for n, obj in json_lines(path):
+        where = f"{path}:{n}"
+        item = rename_keys(obj, ALIASES, where)
+        if set(item) & ROBOT_ONLY:
+            raise TurnsFileError(f"{where}: {sorted(set(item) & ROBOT_ONLY)} are played by `ugotme robot` only")
+        unknown = set(item) - TURN_KEYS
         if unknown:
-            raise ValueError(f"{path}:{n}: unknown keys {sorted(unknown)}")
+            raise TurnsFileError(f"{where}: unknown keys {sorted(unknown)} (a turn has {sorted(TURN_KEYS)}; "
+                                 "README: Turns files)")
+        if not isinstance(item.get("text"), str):
+            raise TurnsFileError(f"{where}: a turn needs 'text' (a string)")
+        for key in ("end", "start", "duration"):
+            value = item.get(key)
+            if (key == "end" or value is not None) and (isinstance(value, bool)
+                                                        or not isinstance(value, (int, float))):
+                raise TurnsFileError(f"{where}: '{key}' must be a number of seconds, got {value!r}")
+        if item.get("start") is None and item.get("duration") is None:
+            raise TurnsFileError(f"{where}: a turn needs 'start' or 'duration' besides 'end'")
         turns.append((n, item))
     turns.sort(key=lambda t: float(t[1]["end"]))
     return turns
@@ -124,7 +142,9 @@ def _run(args: argparse.Namespace) -> int:
                         detect_max_side=args.detect_max_side or None, neutral_anchor=args.neutral_anchor)
     try:
         return run_infer(opts)
-    except (ValueError, OSError) as exc:
+    except BrokenPipeError:
+        raise  # the command line ends quietly (`| head`)
+    except (TurnsFileError, ValueError, OSError) as exc:
         log.error("%s", exc)
         return 2
 
@@ -133,20 +153,24 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     """Add the `infer` subcommand."""
     p = sub.add_parser("infer", help="run a recorded video with timed turns; one JSON line per turn",
                        description=__doc__)
-    p.add_argument("--bundle", type=Path, required=True, help="bundle folder (manifest.json, graphs)")
-    p.add_argument("--video", type=Path, required=True, help="video file readable by OpenCV")
-    p.add_argument("--turns", type=Path, required=True, help="JSON lines: text, start, end[, speaker, from_robot]")
+    p.add_argument("--bundle", type=cli_args.existing_dir, required=True,
+                   help="bundle folder (manifest.json, graphs)")
+    p.add_argument("--video", type=cli_args.existing_file, required=True, help="video file readable by OpenCV")
+    p.add_argument("--turns", type=cli_args.existing_file, required=True,
+                   help="turns file, JSON lines: text, start (or duration), end[, speaker, from_robot, person_id]")
     p.add_argument("--precision", choices=["auto", "fp32", "int8"], default="auto",
                    help="auto: int8 where the bundle kept it (passed its accuracy gate)")
     p.add_argument("--frame-format", choices=["jpeg", "bgr8"], default="jpeg",
                    help="jpeg: re-encode frames as the robot's camera sends them; bgr8: raw (more memory)")
-    p.add_argument("--jpeg-quality", type=int, default=90)
+    p.add_argument("--jpeg-quality", type=cli_args.quality, default=90,
+                   help="JPEG quality 1-100 of the re-encoded frames (--frame-format jpeg)")
     p.add_argument("--frame-selection", choices=["first", "uniform"], default="first",
                    help="which face frames of a long turn enter the model (first 100 as in training)")
     p.add_argument("--no-worker", action="store_true", help="do all vision work at the end of each turn")
     p.add_argument("--seed", type=int, default=0, help="expression variant choice")
-    p.add_argument("--detect-max-side", type=int, default=640,
-                   help="run MTCNN on frames shrunk to this longer side (0: full size); crops use full frames")
+    p.add_argument("--detect-max-side", type=cli_args.non_negative_int, default=640, metavar="PX",
+                   help="run MTCNN on frames shrunk to this longer side, as the server does (0: full size, "
+                        "as `ugotme detect` does unless told); crops use full frames")
     p.add_argument("--neutral-anchor", choices=["window", "segment"], default="window",
                    help="window: the turn's first face is the neutral one (as in training); segment: the "
                         "speaker's first face since the previous turn (faces encoded while streaming)")

@@ -1,7 +1,7 @@
 """The text input of VL2E: dialogue turns, the dialogue context and the prompt's token layout.
 
 This is the one definition used by training, export, evaluation and the runtime (torch-free: it
-needs only ``tokenizers`` and numpy). The layout reproduces the reference's SPCL-style prompt
+needs only ``tokenizers``, 0.15-0.23 or 1.x, and numpy). The layout reproduces the reference's SPCL-style prompt
 (lipzh5/HumanoidVLE ``data_buffers.py`` / the VL2E data loader), for dialogue turns
 ``u_0 .. u_idx`` where ``u_idx`` is the current one::
 
@@ -39,6 +39,7 @@ import tokenizers
 
 from .errors import ManifestError, TurnError
 from .manifest import PromptTemplate, TextConfig
+from .tokenizer_file import TokenizerFile, TokenizerFileError
 
 log = logging.getLogger(__name__)
 
@@ -55,18 +56,19 @@ __all__ = ["Tokenizer", "Turn", "DialogueContext", "build_input_ids", "normalise
 
 class Tokenizer:
     """A ``tokenizers.Tokenizer`` configured by ``TextConfig`` (no padding, no truncation inside:
-    the prompt layout truncates on its own terms)."""
+    the prompt layout truncates on its own terms). Works with ``tokenizers`` 0.15-0.23 and 1.x
+    (``runtime/tokenizer_file.py``)."""
 
-    def __init__(self, tk: tokenizers.Tokenizer, cfg: TextConfig) -> None:
-        tk.no_padding()
-        tk.no_truncation()
+    def __init__(self, tk: "tokenizers.Tokenizer | TokenizerFile", cfg: TextConfig) -> None:
+        if not isinstance(tk, TokenizerFile):
+            tk = TokenizerFile(tk)
         self._tk = tk
         self.cfg = cfg
         mask_id = tk.token_to_id(cfg.mask_token)
         if mask_id != cfg.mask_id:
             raise ManifestError(f"tokenizer: mask token {cfg.mask_token!r} has id {mask_id}, "
                                 f"manifest says {cfg.mask_id}")
-        probe = tk.encode("a").ids
+        probe = tk.encode("a")
         if len(probe) < 2 or probe[0] != cfg.bos_id or probe[-1] != cfg.eos_id:
             raise ManifestError(f"tokenizer: encoding 'a' gives {probe}; the layout needs it to start "
                                 f"with bos {cfg.bos_id} and end with eos {cfg.eos_id}")
@@ -76,13 +78,10 @@ class Tokenizer:
     @classmethod
     def from_file(cls, path: Path, cfg: TextConfig) -> "Tokenizer":
         """Load a ``tokenizer.json`` file."""
-        path = Path(path)
-        if not path.is_file():
-            raise ManifestError(f"tokenizer file {path} is missing")
         try:
-            tk = tokenizers.Tokenizer.from_file(str(path))
-        except Exception as exc:  # tokenizers raises plain Exception subclasses from Rust
-            raise ManifestError(f"tokenizer file {path} could not be read: {exc}") from exc
+            tk = TokenizerFile.load(Path(path))
+        except TokenizerFileError as exc:
+            raise ManifestError(str(exc)) from exc
         return cls(tk, cfg)
 
     @classmethod
@@ -95,10 +94,10 @@ class Tokenizer:
 
     def encode(self, text: str) -> list[int]:
         """Token ids of ``text`` with the special tokens (``[bos] ... [eos]``)."""
-        return self._tk.encode(text).ids
+        return self._tk.encode(text)
 
     def encode_many(self, texts: Sequence[str]) -> list[list[int]]:
-        return [e.ids for e in self._tk.encode_batch(list(texts))]
+        return self._tk.encode_batch(texts)
 
     def decode(self, ids: Iterable[int]) -> str:
         return self._tk.decode([int(i) for i in ids], skip_special_tokens=False)
@@ -242,10 +241,11 @@ def infer_text_config(tokenizer_file: Path, *, max_tokens: int, hidden_size: int
     Special ids are read from the tokenizer itself: bos/eos from encoding "a", the mask token
     among ``<mask>``/``[MASK]`` and the pad token among ``<pad>``/``[PAD]``.
     """
-    tk = tokenizers.Tokenizer.from_file(str(tokenizer_file))
-    tk.no_padding()
-    tk.no_truncation()
-    probe = tk.encode("a").ids
+    try:
+        tk = TokenizerFile.load(Path(tokenizer_file))
+    except TokenizerFileError as exc:
+        raise ManifestError(str(exc)) from exc
+    probe = tk.encode("a")
     mask_token = next((t for t in ("<mask>", "[MASK]") if tk.token_to_id(t) is not None), None)
     pad_token = next((t for t in ("<pad>", "[PAD]") if tk.token_to_id(t) is not None), None)
     if mask_token is None or pad_token is None or len(probe) < 3:

@@ -7,10 +7,13 @@ import argparse
 import dataclasses
 import json
 import logging
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional, TextIO
+
+from ugotme import cli_args
 
 from .recording_reader import RecordingError
 
@@ -86,8 +89,24 @@ def run_replay(opts: "ReplayOptions", json_out: Optional[Path] = None, out: Opti
     if json_out is not None:
         doc = {"recording": str(opts.recording), "bundle": str(opts.bundle),
                "sessions": [dataclasses.asdict(s) for s in sessions], "summary": dataclasses.asdict(summary)}
-        json_out.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+        try:
+            write_atomic(json_out, json.dumps(doc, indent=1) + "\n")
+        except OSError as exc:
+            log.error("cannot write --json %s: %s (the replay's figures are above)", json_out,
+                      exc.strerror or exc)
+            return 2
     return 0
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file beside it, moved into place: the file is
+    whole or absent, never partial."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _prune(args: argparse.Namespace) -> int:
@@ -105,7 +124,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                        description="Deletes frames.bin and frames.idx of the session DIR, or of every "
                                    "session under DIR; turns.jsonl and session.json stay. Prune finished "
                                    "sessions only (a running recorder keeps writing its open files).")
-    p.add_argument("dir", type=Path, help="a session folder or a recording folder (serve --record DIR)")
+    p.add_argument("dir", type=cli_args.existing_dir,
+                   help="a session folder or a recording folder (serve --record DIR)")
     p.add_argument("--keep-turns-only", action="store_true", help="drop the frames, keep the turns")
     p.set_defaults(func=_prune)
 
@@ -114,9 +134,11 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                                    "and turns into a fresh engine with the recorded options, and prints per "
                                    "turn what changed (emotion, top probability, expression by emotion, "
                                    "the frames whose faces were used) and a summary.")
-    p.add_argument("dir", type=Path, help="a session folder or a recording folder (serve --record DIR)")
-    p.add_argument("--bundle", type=Path, required=True, help="bundle folder to replay through")
-    p.add_argument("--json", type=Path, help="also write every turn's comparison and the summary here")
+    p.add_argument("dir", type=cli_args.existing_dir,
+                   help="a session folder or a recording folder (serve --record DIR)")
+    p.add_argument("--bundle", type=cli_args.existing_dir, required=True, help="bundle folder to replay through")
+    p.add_argument("--json", type=cli_args.writable_file, metavar="FILE",
+                   help="also write every turn's comparison and the summary here (whole or not at all)")
     p.add_argument("--vision", choices=("live", "exact"), default="live",
                    help="live: the vision worker as recorded, waited for after every frame (the live "
                         "answers of a server that kept up, exactly with --record-frames all); exact: every "

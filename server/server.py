@@ -27,6 +27,7 @@ from ugotme.runtime.manifest import LABELS
 from ugotme.wire import protocol as P
 from ugotme.wire.security import SecurityError, ServerCurve, start_authenticator
 
+from .answer_source import engine_answer_source
 from .compat import CLOCKS
 from .engine_api import EngineLike
 from .modes import MODES, Mode
@@ -150,10 +151,10 @@ class Server:
         if fallbacks:
             log.warning("int8 graphs failed their self-check on this CPU, serving fp32 instead: %s "
                         "(`ugotme check BUNDLE` shows the figures)", ", ".join(fallbacks))
-        untrained = list(self.engine.untrained_components)
-        if untrained:
-            log.warning("UNTRAINED components in this bundle: %s. Emotions are NOT meaningful until "
-                        "a trained bundle is served; every reply lists them.", ", ".join(untrained))
+        source = engine_answer_source(self.engine)
+        sentence = source.sentence()
+        if sentence:  # every reply lists the untrained components; `used_faces` says if faces answered
+            (log.info if source.meaningful else log.warning)("bundle: %s", sentence)
 
     def stop(self, timeout: float = 10.0) -> None:
         """Stop receiving, answer the turns already queued (within ``timeout``), close everything."""

@@ -73,10 +73,13 @@ def test_quick_bench_writes_json_and_plot(face_stub, tmp_path, capsys):
     assert code == 0
     printed = capsys.readouterr().out
     assert "| bundle | row |" in printed and "| target |" in printed
+    from ugotme.runtime.cpu import this_cpu
+    assert f"Measured on {this_cpu().model}" in printed and "int8 kernel" in printed  # where it ran
 
     data = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the JSON report"))
     machine = data["machine"]
     assert machine["cpu_model"] and machine["logical_cores"] >= 1
+    assert machine["int8_kernel"] == this_cpu().kernel.value and machine["cpu_isa_flags"] == sorted(this_cpu().flags)
     assert data["versions"]["onnxruntime"] and data["threads"]["stage_sessions_intra_op"] == 2
     assert data["quick"] is True
     (label,) = data["bundles"]

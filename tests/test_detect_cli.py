@@ -103,7 +103,10 @@ def test_detect_with_stub_graphs_finds_nothing(tmp_path, images, capsys):
 
 def test_detect_bad_bundle(tmp_path, images, capsys):
     d, _ = images
-    assert main(["detect", "--bundle", str(tmp_path / "nowhere"), str(d / "astronaut.png")]) == 2
+    with pytest.raises(SystemExit) as exc:  # a missing folder: argparse's error, before anything loads
+        main(["detect", "--bundle", str(tmp_path / "nowhere"), str(d / "astronaut.png")])
+    assert exc.value.code == 2 and "--bundle" in capsys.readouterr().err
+    assert main(["detect", "--bundle", str(tmp_path), str(d / "astronaut.png")]) == 2  # a folder, no bundle
     assert "cannot open bundle" in capsys.readouterr().err
 
 

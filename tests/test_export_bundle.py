@@ -7,7 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -183,48 +182,9 @@ def test_reference_checkpoint_without_opt_needs_the_neutral_norm_flag(reference_
         bw.ExportOptions(out=tmp_path / "b", default=True, neutral_norm=True)
 
 
-@pytest.mark.slow
-def test_reference_checkpoint_exports_in_exact_mode_matching_the_torch_reference(reference_ckpt, tmp_path):
-    from ugotme.export.checkpoint import load_checkpoint
-    from ugotme.runtime.manifest import PAD_STATES_SHARED
-    from ugotme.runtime.text import pad_batch
-    from ugotme.runtime.text_encoder import TextEncoder
-
-    ckpt, text_dir = reference_ckpt
-    out = tmp_path / "ref-bundle"
-    m = bw.build_bundle(bw.ExportOptions(out=out, checkpoint=ckpt, fmt="reference", text_encoder_dir=text_dir,
-                                         meld_dir=_meld(), neutral_norm=True))
-    assert (m.fusion.variant, m.fusion.padding, m.fusion.text_tokens, m.fusion.max_frames) == \
-        ("reference", "exact", 256, 100)
-    assert m.untrained_components == []
-    bundle = open_bundle(out)
-    shapes = {i.name: i.shape for i in bundle.sessions["fusion"].get_inputs()}
-    assert shapes["text_states"] == ["batch", 256, 64] and shapes["face_embeddings"] == ["batch", 100, 512]
-    whole = [x for x in m.graphs["fusion"].files["fp32"].gates if x.name.startswith("whole VL2E forward")]
-    assert whole[0].value < 1e-5
-    # Independently: the bundle's pieces vs the torch reference forward on new inputs.
-    model = load_checkpoint(ckpt, fmt="reference", text_encoder_dir=text_dir).model
-    rng = np.random.default_rng(7)
-    rows = [rng.integers(4, 900, n) for n in (12, 40)]
-    ids, tmask = pad_batch(rows, 256, 1)
-    faces = (rng.random((2, 100, 3, 160, 160), dtype=np.float32) * 2 - 1)
-    fmask = np.zeros((2, 100), np.int64)
-    fmask[0, :3] = 1
-    with torch.no_grad():
-        ref = model(torch.from_numpy(ids), torch.from_numpy(faces), torch.from_numpy(fmask)).numpy()
-    s = bundle.sessions
-    states = s["text_encoder"].run(None, {"input_ids": ids, "attention_mask": tmask})[0]
-    # RoBERTa's pads share one state: the runtime runs 41 tokens instead of 256, same numbers.
-    assert m.text.pad_states == PAD_STATES_SHARED
-    assert all(any("one pad vs padded" in g.name and g.passed for g in f.gates)
-               for f in m.graphs["text_encoder"].files.values())
-    short = TextEncoder(s["text_encoder"], m.graphs["text_encoder"], m.text).encode(ids, tmask)
-    assert np.abs(short - states).max() <= 1e-6 * np.abs(states).max()
-    emb = np.zeros((2, 100, 512), np.float32)
-    emb[fmask == 1] = s["face_encoder"].run(None, {"faces": faces[fmask == 1]})[0]
-    got = s["fusion"].run(None, {"text_states": states, "text_mask": tmask, "face_embeddings": emb,
-                                 "face_mask": fmask})[0]
-    assert np.abs(got - ref).max() < 1e-5
+# The reference checkpoint's export in exact mode against the torch reference forward, its pad
+# states and whole-forward gate: tests/test_reference_forms.py (the README's command on the forms
+# people hold the file in; one export serves both).
 
 
 # --- options, default weights, CLI ---------------------------------------------------------------

@@ -64,21 +64,24 @@ def test_batchnorm_reestimation_makes_a_random_encoder_respond_to_faces(sets):
         reestimate_batchnorm(model, sets["fit"][:1])
 
 
-@pytest.mark.slow
-def test_int8_of_the_reestimated_encoder_is_judged_on_real_faces(tmp_path, sets):
-    from ugotme.export.vision_export import FACE_INT8_RECIPES, export_face_encoder
-    torch.manual_seed(0)
-    model = InceptionResnetV1().eval()
-    reestimate_batchnorm(model, sets["fit"])
-    spec = export_face_encoder(model, tmp_path, int8=True, calib_faces=None, real_faces=None,
-                               trained=False, weights_source="random, BN re-estimated (test)")
+def test_int8_of_the_reestimated_encoder_is_judged_on_real_faces(default_bundle):
+    """The default bundle's face encoder is this very encoder (seed 0, BatchNorm re-estimated on the
+    fit set, exported with int8): its int8 variant was judged by the real-faces gate, and carries a
+    self-check sample of the gate's faces."""
+    from ugotme.export.vision_export import FACE_INT8_RECIPES
+    from ugotme.runtime.manifest import ROLE_FACE, Manifest
+
+    spec = Manifest.load(default_bundle).graphs[ROLE_FACE]
+    assert "BatchNorm" in spec.weights_source or "BatchNorm" in spec.notes
     # the real-faces gate decides; on this encoder a recipe passes (figures in docs/BENCHMARKS.md)
     assert spec.int8_status == "kept", spec.int8_status
     gates = spec.files["int8"].gates
     assert [g.metric for g in gates] == ["cosine_min", "max_abs_diff", "deviation_over_spread"]
     assert all(g.passed for g in gates) and "cameraman" in gates[0].inputs
     assert any(recipe in spec.notes for recipe, _, _ in FACE_INT8_RECIPES)
-    assert (tmp_path / "face_encoder.int8.onnx").exists()
+    check = spec.files["int8"].self_check
+    assert check is not None and [g.metric for g in check.gates] == ["cosine_min", "max_abs_diff"]
+    assert all(g.passed for g in check.gates) and (default_bundle / spec.files["int8"].file).exists()
 
 
 @pytest.mark.slow

@@ -53,6 +53,7 @@ def test_infer_reports_bad_input(tmp_path, clip):
     turns = tmp_path / "turns.jsonl"
     turns.write_text("{not json\n")
     assert main(["infer", "--bundle", str(bundle), "--video", str(clip), "--turns", str(turns)]) == 2
-    turns.write_text(json.dumps({"text": "x", "end": 1.0}) + "\n")
-    assert main(["infer", "--bundle", str(bundle), "--video", str(tmp_path / "none.avi"),
-                 "--turns", str(turns)]) == 2
+    turns.write_text(json.dumps({"text": "x", "start": 0.5, "end": 1.0}) + "\n")
+    with pytest.raises(SystemExit) as exc:  # a missing video is an argument error, found before loading
+        main(["infer", "--bundle", str(bundle), "--video", str(tmp_path / "none.avi"), "--turns", str(turns)])
+    assert exc.value.code == 2

@@ -229,6 +229,28 @@ def test_documented_keys_match_the_decoder() -> None:
         assert tables.get(cls.TYPE) == wire, cls.TYPE
 
 
+def test_documented_frame_format_spellings_are_what_the_runtime_reads() -> None:
+    """PROTOCOL.md's `format` row names every spelling the runtime's frame check reads; each maps to
+    one of the names `describe` lists, and a name outside them is refused."""
+    import re
+    from pathlib import Path
+
+    from ugotme.frame_formats import FRAME_FORMATS
+    from ugotme.runtime.errors import FrameDecodeError
+    from ugotme.runtime.jpeg import normalise_format
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "PROTOCOL.md").read_text(encoding="utf-8")
+    row = next(line for line in doc.splitlines() if line.startswith("| `format` | str |"))
+    spellings = [s for s in re.findall(r"`([^`]+)`", row) if s not in ("format", "describe", "frame_formats",
+                                                                          "bad_frame", "jpeg compressed")]
+    assert set(FRAME_FORMATS) <= set(spellings) and {"JPEG", "jpg", "bgr8; jpeg compressed bgr8"} <= set(spellings)
+    for spelling in spellings:
+        assert normalise_format(spelling) in FRAME_FORMATS, spelling
+    for refused in ("png", "bgr", "jpeg2000", ""):
+        with pytest.raises(FrameDecodeError):
+            normalise_format(refused)
+
+
 # Frame content is judged once, by the runtime's frame check where the frame enters the engine
 # (runtime/ring_buffer.py, runtime/jpeg.py): the wire carries these, the ring refuses them.
 FRAME_CONTENT_CASES = [

@@ -236,7 +236,9 @@ def test_record_prune_drops_frames_and_keeps_turns(tmp_path: Path, jpegs: list[b
         got = read_session(path)
         assert got.frames == [] and [t["text"] for t in got.turns] == ["kept"]
         assert got.meta["frames_pruned_at"] > 0 and _mode(path / SESSION_FILE) == 0o600
-    assert main(["record-prune", str(tmp_path / "none"), "--keep-turns-only"]) == 2
+    with pytest.raises(SystemExit) as missing:  # argparse's error (ugotme/cli_args.py), exit 2
+        main(["record-prune", str(tmp_path / "none"), "--keep-turns-only"])
+    assert missing.value.code == 2
 
 
 class _NoHints:
@@ -326,7 +328,7 @@ def test_serve_record_flags(tmp_path: Path) -> None:
     assert parse("--record", str(tmp_path)).record.frames == "turns"  # the default keeps the turns' frames
     both = parse("--record", str(tmp_path), "--view", "0")  # the recorder and the operator view together
     assert both.record is not None and both.view is not None
-    with pytest.raises(ValueError, match="record-max-gb"):
+    with pytest.raises(SystemExit):  # refused by argparse (ugotme/cli_args.py), before anything loads
         parse("--record", str(tmp_path), "--record-max-gb", "-1")
     with pytest.raises(SystemExit):
         parse("--record", str(tmp_path), "--record-frames", "some")

@@ -106,11 +106,12 @@ def test_each_form_exports_without_omegaconf_and_matches_the_torch_forward(forms
     from ugotme.runtime.text import pad_batch
 
     root, text_dir = forms["root"], forms["text_dir"]
-    flags = {"training file": [], "model wrapper": ["--neutral-norm", "off"],
-             "bare state dict": ["--neutral-norm", "on"]}
-    runs = {form: ["export", "--checkpoint", str(path), "--text-encoder", str(text_dir), "--meld-dir",
-                   str(_meld()), "--out", str(root / f"bundle-{form.replace(' ', '-')}"), *flags[form]]
-            for form, path in forms["files"].items()}
+    # Two exports: the setting read from the file, and from the flag (the bare state dict takes the
+    # flag path too; test_each_form_loads_without_omegaconf shows it holds the same weights).
+    flags = {"training file": [], "model wrapper": ["--neutral-norm", "off"]}
+    runs = {form: ["export", "--checkpoint", str(forms["files"][form]), "--text-encoder", str(text_dir),
+                   "--meld-dir", str(_meld()), "--out", str(root / f"bundle-{form.replace(' ', '-')}"), *flags[form]]
+            for form in flags}
     code = """
         import json
         from ugotme.cli import main
@@ -124,8 +125,7 @@ def test_each_form_exports_without_omegaconf_and_matches_the_torch_forward(forms
     assert "neutral normalisation on: from the checkpoint's train.vfeat_neutral_norm=1" in proc.stderr
     assert "neutral normalisation off: from the export flag (--neutral-norm off)" in proc.stderr
 
-    want_mode = {"training file": "uint8_wrap_delta_first_face", "model wrapper": "none",
-                 "bare state dict": "uint8_wrap_delta_first_face"}
+    want_mode = {"training file": "uint8_wrap_delta_first_face", "model wrapper": "none"}
     model = load_checkpoint(forms["files"]["model wrapper"], text_encoder_dir=text_dir).model
     rng = np.random.default_rng(11)
     ids, tmask = pad_batch([rng.integers(4, 900, n) for n in (12, 40)], 256, 1)
@@ -145,6 +145,36 @@ def test_each_form_exports_without_omegaconf_and_matches_the_torch_forward(forms
         assert form in m.description
         got = _logits_from_bundle(bundle, ids, tmask, faces, fmask)
         assert np.abs(got - ref).max() <= 1e-4, form
+    _exact_mode_matches_the_reference(root / "bundle-training-file", ids, tmask, faces, fmask, ref)
+
+
+def _exact_mode_matches_the_reference(path: Path, ids, tmask, faces, fmask, ref) -> None:
+    """A reference checkpoint exports in exact mode (256 tokens, 100 slots), trained, its whole
+    forward gated; RoBERTa's pads share one state, so the runtime's short run equals the padded one."""
+    from ugotme.runtime.bundle import open_bundle
+    from ugotme.runtime.manifest import PAD_STATES_SHARED, Manifest
+    from ugotme.runtime.text_encoder import TextEncoder
+
+    m = Manifest.load(path)
+    assert (m.fusion.variant, m.fusion.padding, m.fusion.text_tokens, m.fusion.max_frames) == \
+        ("reference", "exact", 256, 100)
+    assert m.untrained_components == []
+    s = open_bundle(path).sessions
+    shapes = {i.name: i.shape for i in s["fusion"].get_inputs()}
+    assert shapes["text_states"] == ["batch", 256, 64] and shapes["face_embeddings"] == ["batch", 100, 512]
+    whole = [x for x in m.graphs["fusion"].files["fp32"].gates if x.name.startswith("whole VL2E forward")]
+    assert whole[0].value < 1e-5
+    states = s["text_encoder"].run(None, {"input_ids": ids, "attention_mask": tmask})[0]
+    assert m.text.pad_states == PAD_STATES_SHARED
+    assert all(any("one pad vs padded" in g.name and g.passed for g in f.gates)
+               for f in m.graphs["text_encoder"].files.values())
+    short = TextEncoder(s["text_encoder"], m.graphs["text_encoder"], m.text).encode(ids, tmask)
+    assert np.abs(short - states).max() <= 1e-6 * np.abs(states).max()
+    emb = np.zeros((ids.shape[0], 100, 512), np.float32)
+    emb[fmask == 1] = s["face_encoder"].run(None, {"faces": faces[fmask == 1]})[0]
+    got = s["fusion"].run(None, {"text_states": states, "text_mask": tmask, "face_embeddings": emb,
+                                 "face_mask": fmask})[0]
+    assert np.abs(got - ref).max() < 1e-5
 
 
 # --- what is refused, and what never runs ------------------------------------------------------

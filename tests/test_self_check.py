@@ -163,3 +163,21 @@ def test_this_cpu_is_recorded_in_manifest_form():
     record = cpu.record()
     assert record.int8_kernel == cpu.kernel.value and record.cores >= 1 and record.model
     assert dataclasses.asdict(record)["flags"] == sorted(cpu.flags)
+
+
+def test_the_server_says_so_in_describe_stats_and_every_reply(stub, tmp_path):
+    from ugotme.robot_client.link import LinkOptions, NativeLink
+    from ugotme.server.server import Server, ServerOptions
+
+    engine = Engine.from_bundle(_with_int8_fusion(_copy(stub, tmp_path), scale=1.5), EngineOptions(seed=0))
+    server = Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20)).start()
+    link = NativeLink(LinkOptions(frame_port=server.frame_port, turn_port=server.turn_port, timeout_s=10.0))
+    try:
+        assert link.describe().int8_fallbacks == [ROLE_FUSION]
+        reply = link.turn("I got the job!", end=1.0, duration=1.0)
+        assert NoteCode.INT8_FALLBACK.value in (reply.note_codes or [])
+        assert link.stats().engine["int8_fallbacks"] == [ROLE_FUSION]
+    finally:
+        link.close()
+        server.stop()
+        engine.close()

@@ -33,19 +33,25 @@ def test_serve_options_from_flags(tmp_path: Path) -> None:
     assert opts.server.compat == "humanoidvle" and opts.server.robot_host == "10.0.0.5"
     assert (opts.server.robot_frame_port, opts.server.robot_turn_port) == (5000, 2004)
     assert opts.server.host == "127.0.0.1"
-    with pytest.raises(ValueError, match="--robot"):
-        serve_options(build_parser().parse_args(["serve", "--bundle", str(tmp_path), "--compat", "humanoidvle"]))
+    with pytest.raises(SystemExit):  # --compat without --robot: argparse's error (test_cli_mistakes.py)
+        build_parser().parse_args(["serve", "--bundle", str(tmp_path), "--compat", "humanoidvle"])
     assert (opts.max_frame_bytes, opts.max_frame_pixels) == (1 << 20, 8192 * 8192)  # the documented defaults
     sized = serve_options(build_parser().parse_args(["serve", "--bundle", str(tmp_path), "--max-frame-mb", "3",
                                                      "--max-frame-pixels", "921600"]))
     assert (sized.max_frame_bytes, sized.max_frame_pixels) == (3 << 20, 1280 * 720)
-    with pytest.raises(ValueError, match="positive"):
-        serve_options(build_parser().parse_args(["serve", "--bundle", str(tmp_path), "--max-frame-pixels", "0"]))
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["serve", "--bundle", str(tmp_path), "--max-frame-pixels", "0"])
 
 
-def test_serve_refuses_a_missing_bundle(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_serve_refuses_a_missing_bundle(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["serve", "--bundle", str(tmp_path / "nothing")])
+    assert exc.value.code == 2 and "--bundle" in capsys.readouterr().err
+
+
+def test_serve_refuses_a_bundle_it_cannot_open(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     with caplog.at_level(logging.ERROR):
-        assert main(["serve", "--bundle", str(tmp_path / "nothing")]) == 2
+        assert main(["serve", "--bundle", str(tmp_path), "--frame-port", "0", "--turn-port", "0"]) == 2
     assert any("cannot open bundle" in r.message for r in caplog.records)
 
 
@@ -57,11 +63,11 @@ def stub_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_stub_bundle(tmp_path_factory.mktemp("stub") / "bundle")
 
 
-def test_serve_refuses_a_public_bind_without_keys(stub_bundle: Path, caplog: pytest.LogCaptureFixture) -> None:
-    with caplog.at_level(logging.ERROR):
-        assert main(["serve", "--bundle", str(stub_bundle), "--host", "0.0.0.0", "--frame-port", "0",
-                     "--turn-port", "0"]) == 2
-    assert any("--insecure" in r.message for r in caplog.records)
+def test_serve_refuses_a_public_bind_without_keys(stub_bundle: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:  # before the bundle loads
+        main(["serve", "--bundle", str(stub_bundle), "--host", "0.0.0.0", "--frame-port", "0", "--turn-port", "0"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "--host" in err and "--insecure" in err
 
 
 def test_serve_process_answers_and_stops_on_sigint(stub_bundle: Path) -> None:

@@ -170,20 +170,21 @@ def test_view_bind_rule() -> None:
         ViewOptions(host="0.0.0.0")  # off loopback only with a token
 
 
-def test_serve_view_arguments() -> None:
+def test_serve_view_arguments(tmp_path: Path) -> None:
     from ugotme.cli import build_parser
     from ugotme.server.cli import serve_options
 
     parse = build_parser().parse_args
-    assert serve_options(parse(["serve", "--bundle", "b"])).view is None
-    opts = serve_options(parse(["serve", "--bundle", "b", "--view"])).view
+    b = str(tmp_path)  # the bundle folder must exist (its contents are judged when it loads)
+    assert serve_options(parse(["serve", "--bundle", b])).view is None
+    opts = serve_options(parse(["serve", "--bundle", b, "--view"])).view
     assert opts is not None and (opts.host, opts.port, opts.token, opts.max_fps) == ("127.0.0.1", 5562, None, 5.0)
-    opts = serve_options(parse(["serve", "--bundle", "b", "--view", "0", "--view-fps", "2"])).view
+    opts = serve_options(parse(["serve", "--bundle", b, "--view", "0", "--view-fps", "2"])).view
     assert opts is not None and (opts.port, opts.max_fps) == (0, 2.0)
-    opts = serve_options(parse(["serve", "--bundle", "b", "--view", "--view-host", "0.0.0.0", "--insecure"])).view
+    opts = serve_options(parse(["serve", "--bundle", b, "--view", "--view-host", "0.0.0.0", "--insecure"])).view
     assert opts is not None and opts.token
-    with pytest.raises(SecurityError):
-        serve_options(parse(["serve", "--bundle", "b", "--view", "--view-host", "0.0.0.0"]))
+    with pytest.raises(SystemExit):  # the --host rule, refused by argparse before anything loads
+        parse(["serve", "--bundle", b, "--view", "--view-host", "0.0.0.0"])
     demo = build_parser().parse_args(["demo", "--view"])
     assert demo.view == 0 and demo.view_hold == 120.0
 

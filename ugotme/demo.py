@@ -5,6 +5,7 @@ at 25 FPS 1280x720 with a short scripted dialogue, and prints each answer and a 
 from __future__ import annotations
 
 import importlib.util
+import json
 import logging
 import os
 import sys
@@ -27,6 +28,7 @@ from ugotme.runtime.errors import UGotMeError
 from ugotme.runtime.notes import NoteCode
 from ugotme.runtime.manifest import DEFAULT_WEIGHTS_KEY, DEFAULT_WEIGHTS_RELPATH, MANIFEST_NAME, Manifest, sha256_file
 from ugotme.wire import protocol as P
+from ugotme.server.answer_source import engine_answer_source
 from ugotme.server.engine_api import EngineLike, load_engine
 from ugotme.server.server import Server, ServerOptions
 from ugotme.server.view import OperatorView, ViewOptions
@@ -132,13 +134,41 @@ def run_demo(opts: DemoOptions, out: TextIO = sys.stdout,
         engine.close()
 
 
+def default_weights_figures() -> str:
+    """The shipped default weights' MELD test figures in words ("" when not shipped or not recorded)."""
+    weights = shipped_default_weights()
+    record = weights.with_suffix(".json") if weights is not None else None
+    try:
+        evaluation = json.loads(record.read_text(encoding="utf-8"))["evaluation"] if record else {}
+        served = evaluation["test_fp32_deployment_prompt"]["weighted_f1"]
+        named = evaluation["test_fp32_training_prompt"]["weighted_f1"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return ""
+    return (f"MELD test weighted-F1 {named:.1f} with speaker names in the prompt, {served:.1f} without "
+            "(docs/MODEL_CARD.md)")
+
+
+def untrained_note(engine: EngineLike, default_bundle: bool) -> str:
+    """What the untrained components mean for this demo's answers ("" when every one is trained)."""
+    source = engine_answer_source(engine)
+    if not (source.untrained_used or source.untrained_unused):
+        return ""
+    names = ", ".join(source.untrained_used + source.untrained_unused)
+    if not source.meaningful:
+        return (f"untrained components: {names}, used for the answers: the emotions below show the loop "
+                "working, not a trained model's judgement")
+    figures = default_weights_figures() if default_bundle else ""
+    return (f"untrained components: {names}, not used for the answers: they come from "
+            f"{'text and faces' if source.faces else 'text alone'}, through the trained text encoder and "
+            f"fusion" + (f"; {figures}" if figures else ""))
+
+
 def _run(engine: EngineLike, opts: DemoOptions, out: TextIO, stop: threading.Event) -> int:
-    untrained = list(engine.untrained_components)
+    untrained = untrained_note(engine, default_bundle=opts.bundle is None)
     out.write(f"ugotme demo: bundle {engine.bundle_version}, "
               f"{'HumanoidVLE-compatible' if opts.compat else 'native'} protocol on 127.0.0.1\n")
     if untrained:
-        out.write(f"NOTE: untrained components: {', '.join(untrained)}. The emotions below show the "
-                  "loop working, not a trained model's judgement.\n")
+        out.write(f"NOTE: {untrained}.\n")
     out.write(f"Streaming a {opts.width}x{opts.height} scene at {opts.fps:g} FPS: one speaker centred, "
               "two distractor faces at the sides.\n\n")
     out.flush()
@@ -222,7 +252,7 @@ def _print_turn(o: TurnOutcome, out: TextIO) -> None:
     out.flush()
 
 
-def _print_summary(report: RobotReport, stats: dict, untrained: list[str], out: TextIO) -> None:
+def _print_summary(report: RobotReport, stats: dict, untrained: str, out: TextIO) -> None:
     human = [o.round_trip_ms for o in report.outcomes if not o.turn.robot and not o.turn.reset and not o.error]
     lat = stats.get("latency_ms", {})
     rt = np.percentile(human, [50, 95]) if human else (0.0, 0.0)
@@ -236,5 +266,5 @@ def _print_summary(report: RobotReport, stats: dict, untrained: list[str], out: 
               f"{engine.get('frames_strided', 0)}, decode errors {stats.get('decode_errors', 0)}\n")
     out.write(f"  JPEG encode p50 {report.encode_ms_p50:.1f} ms; {report.seconds:.1f} s in all\n")
     if untrained:
-        out.write(f"  untrained: {', '.join(untrained)} (train on MELD for meaningful emotions)\n")
+        out.write(f"  {untrained}\n")
     out.flush()

@@ -6,8 +6,8 @@ import argparse
 import logging
 import signal
 import threading
-from pathlib import Path
 
+from ugotme import cli_args
 from ugotme.errors import UGotMeError
 
 log = logging.getLogger(__name__)
@@ -21,13 +21,13 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                                    "rebuilt when the package ships other default weights than it was "
                                    "built from), then streams a synthetic scene and a short dialogue "
                                    "on loopback.")
-    p.add_argument("--bundle", type=Path, help="serve this bundle instead of the cached default one")
+    p.add_argument("--bundle", type=cli_args.existing_dir, help="serve this bundle instead of the cached default one")
     p.add_argument("--compat", action="store_true",
                    help="use the HumanoidVLE-compatible wire instead of the native protocol")
     from ugotme.server.cli import add_view_arguments  # stdlib-light: argparse helpers only
 
     add_view_arguments(p, 0)
-    p.add_argument("--view-hold", type=float, default=120.0, metavar="S",
+    p.add_argument("--view-hold", type=cli_args.non_negative_float, default=120.0, metavar="S",
                    help="with --view: keep streaming S seconds after the dialogue so you can look (Ctrl-C ends it)")
     p.set_defaults(func=_demo)
 

@@ -95,25 +95,55 @@ def _load(path: Path, need_secret: bool) -> tuple[bytes, Optional[bytes]]:
     return public, secret
 
 
+_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
+
+
+def check_client_name(name: str) -> str:
+    """``name`` if it can name a client's key files (letters, digits, ``-``, ``_``, ``.``; not starting
+    with ``.``), else SecurityError."""
+    if not name or name.startswith(".") or not set(name) <= _NAME_CHARS:
+        raise SecurityError(f"bad client name {name!r}: use letters, digits, '-', '_' or '.' (not first)")
+    return name
+
+
 def generate_keys(out: Path, clients: Sequence[str] = ("robot",)) -> list[Path]:
     """Write a server key pair and one pair per client name into ``out`` (layout above).
-    Refuses to overwrite an existing server key. Returns the files written."""
+    Every name is checked and every target is known free before anything is written; a failure
+    part-way removes what this call wrote (files, and folders it created). Refuses to overwrite
+    existing keys. Returns the files written."""
     out = Path(out)
-    if (out / f"{SERVER_NAME}.key_secret").exists():
-        raise SecurityError(f"{out}: keys already exist; choose an empty folder")
-    (out / CLIENTS_DIR).mkdir(parents=True, exist_ok=True)
-    (out / CLIENT_SECRETS_DIR).mkdir(parents=True, exist_ok=True)
-    written = [Path(p) for p in zmq.auth.create_certificates(str(out), SERVER_NAME)]
     for name in clients:
-        if not name or "/" in name or name.startswith("."):
-            raise SecurityError(f"bad client name {name!r}")
-        public, secret = zmq.auth.create_certificates(str(out / CLIENT_SECRETS_DIR), name)
-        allowed = out / CLIENTS_DIR / Path(public).name
-        shutil.copyfile(public, allowed)
-        written += [Path(secret), Path(public), allowed]
-    for path in written:
-        if path.name.endswith(".key_secret"):
-            path.chmod(0o600)
+        check_client_name(name)
+    if len(set(clients)) != len(clients):
+        raise SecurityError(f"client names repeat: {sorted(clients)}")
+    targets = [out / f"{SERVER_NAME}.key", out / f"{SERVER_NAME}.key_secret"]
+    for name in clients:
+        targets += [out / CLIENTS_DIR / f"{name}.key", out / CLIENT_SECRETS_DIR / f"{name}.key",
+                    out / CLIENT_SECRETS_DIR / f"{name}.key_secret"]
+    existing = [t for t in targets if t.exists()]
+    if existing:
+        raise SecurityError(f"{out}: keys already exist ({existing[0].name}); choose an empty folder")
+    created = [d for d in (out, out / CLIENTS_DIR, out / CLIENT_SECRETS_DIR) if not d.exists()]
+    written: list[Path] = []
+    try:
+        for d in (out / CLIENTS_DIR, out / CLIENT_SECRETS_DIR):
+            d.mkdir(parents=True, exist_ok=True)
+        written += [Path(p) for p in zmq.auth.create_certificates(str(out), SERVER_NAME)]
+        for name in clients:
+            public, secret = zmq.auth.create_certificates(str(out / CLIENT_SECRETS_DIR), name)
+            written += [Path(secret), Path(public)]
+            allowed = out / CLIENTS_DIR / Path(public).name
+            shutil.copyfile(public, allowed)
+            written.append(allowed)
+        for path in written:
+            if path.name.endswith(".key_secret"):
+                path.chmod(0o600)
+    except BaseException:
+        for path in targets:
+            path.unlink(missing_ok=True)
+        for d in reversed(created):
+            shutil.rmtree(d, ignore_errors=True)
+        raise
     return written
 
 

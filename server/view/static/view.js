@@ -28,12 +28,20 @@
     return new Date(epochSeconds * 1000).toLocaleTimeString();
   }
 
-  function warnUntrained(names) {
+  // What the untrained components mean for the answers: only the face path (face encoder, MTCNN)
+  // untrained, and a turn answered without faces (used_faces false): they did not answer.
+  function warnUntrained(names, usedFaces) {
     if (!names || !names.length) return;
     view.untrained = names;
     const box = $("untrained");
-    box.textContent = "Untrained components in this bundle: " + names.join(", ") +
-      ". The emotions shown are NOT meaningful until a trained bundle is served.";
+    const faceOnly = names.every((n) => n === "face_encoder" || n.startsWith("mtcnn_"));
+    let meaning = " The emotions shown are NOT meaningful until a trained bundle is served.";
+    if (faceOnly && usedFaces === false) {
+      meaning = " Not used for the answers: they come from text alone, through the trained text encoder and fusion.";
+    } else if (faceOnly && usedFaces === undefined) {
+      meaning = " They reach the answers only where faces are fused (each turn shows whether it used faces).";
+    }
+    box.textContent = "Untrained components in this bundle: " + names.join(", ") + "." + meaning;
     box.hidden = false;
   }
 
@@ -159,7 +167,7 @@
       r.notes.forEach((n) => notes.appendChild(el("li", null, n)));
       item.appendChild(notes);
     }
-    warnUntrained(r.untrained_components);
+    warnUntrained(r.untrained_components, r.from_robot ? undefined : r.used_faces);
     $("turns").prepend(item);
     view.turns += 1;
   }
