@@ -116,10 +116,11 @@ def quantize_static_qdq(fp32_path: Path, int8_path: Path, input_name: str,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
             calibrate_method=CalibrationMethod.MinMax if percentile is None else CalibrationMethod.Percentile,
             nodes_to_exclude=exclude,
-            # MinMax merges the ranges of every few batches (same ranges, bounded memory); the
-            # percentile calibrator keeps every activation of every input in memory
+            # No CalibMaxIntermediateOutputs: onnxruntime 1.32's MinMax calibrator drops each full group
+            # of that many batches without reading it (collect_data clears before computing), so only
+            # the last len % N batches would calibrate. Both calibrators now hold every activation.
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True}
-            | ({"CalibMaxIntermediateOutputs": 4} if percentile is None else {"CalibPercentile": percentile}))
+            | ({} if percentile is None else {"CalibPercentile": percentile}))
     log.info("quantized %s -> %s (%.2f MB)", fp32_path.name, int8_path.name,
              int8_path.stat().st_size / 1e6)
     return int8_path

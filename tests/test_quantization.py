@@ -96,3 +96,25 @@ def test_static_qdq_weights_are_seven_bit_too(tmp_path):
     out = quantize_static_qdq(src, tmp_path / "conv.int8.onnx", "x", calib)
     weights = _int8_weights(onnx.load(str(out)))
     assert weights and max(int(np.abs(q.astype(np.int32)).max()) for q in weights) <= MAX_ABS_INT8_WEIGHT
+
+
+def test_static_calibration_reads_every_input(tmp_path):
+    """The activation range comes from all calibration inputs, not only the last few (onnxruntime's
+    CalibMaxIntermediateOutputs drops full groups of batches unread): one input far larger than
+    the rest, placed first, must set the input's quantization scale."""
+    from ugotme.export.quantization import quantize_static_qdq
+
+    rng = np.random.default_rng(2)
+    w = rng.uniform(-1, 1, (4, 3, 3, 3)).astype(np.float32)
+    graph = helper.make_graph([helper.make_node("Conv", ["x", "W"], ["y"], pads=[1, 1, 1, 1])], "conv",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 8, 8])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4, 8, 8])],
+                              [numpy_helper.from_array(w, "W")])
+    src = tmp_path / "conv.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(src))
+    calib = [np.full((1, 3, 8, 8), 100.0, np.float32)] + [rng.uniform(0, 1, (1, 3, 8, 8)).astype(np.float32)
+                                                          for _ in range(8)]
+    out = quantize_static_qdq(src, tmp_path / "conv.int8.onnx", "x", calib, preprocess=False)
+    q = onnx.load(str(out))
+    scales = [numpy_helper.to_array(i) for i in q.graph.initializer if i.name.startswith("x_scale")]
+    assert scales and float(scales[0]) >= 100.0 / 255 * 0.99

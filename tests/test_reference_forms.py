@@ -106,9 +106,9 @@ def test_each_form_exports_without_omegaconf_and_matches_the_torch_forward(forms
     from ugotme.runtime.text import pad_batch
 
     root, text_dir = forms["root"], forms["text_dir"]
-    # Two exports: the setting read from the file, and from the flag (the bare state dict takes the
-    # flag path too; test_each_form_loads_without_omegaconf shows it holds the same weights).
-    flags = {"training file": [], "model wrapper": ["--neutral-norm", "off"]}
+    # One export: the training file, whose setting is read from the file (the other forms hold the
+    # same weights, test_each_form_loads_without_omegaconf; their flag path is checked below).
+    flags: dict[str, list[str]] = {"training file": []}
     runs = {form: ["export", "--checkpoint", str(forms["files"][form]), "--text-encoder", str(text_dir),
                    "--meld-dir", str(_meld()), "--out", str(root / f"bundle-{form.replace(' ', '-')}"), *flags[form]]
             for form in flags}
@@ -123,9 +123,8 @@ def test_each_form_exports_without_omegaconf_and_matches_the_torch_forward(forms
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result == {"codes": {f: 0 for f in runs}, "omegaconf": False}, proc.stderr[-3000:]
     assert "neutral normalisation on: from the checkpoint's train.vfeat_neutral_norm=1" in proc.stderr
-    assert "neutral normalisation off: from the export flag (--neutral-norm off)" in proc.stderr
 
-    want_mode = {"training file": "uint8_wrap_delta_first_face", "model wrapper": "none"}
+    want_mode = {"training file": "uint8_wrap_delta_first_face"}
     model = load_checkpoint(forms["files"]["model wrapper"], text_encoder_dir=text_dir).model
     rng = np.random.default_rng(11)
     ids, tmask = pad_batch([rng.integers(4, 900, n) for n in (12, 40)], 256, 1)
@@ -146,6 +145,25 @@ def test_each_form_exports_without_omegaconf_and_matches_the_torch_forward(forms
         got = _logits_from_bundle(bundle, ids, tmask, faces, fmask)
         assert np.abs(got - ref).max() <= 1e-4, form
     _exact_mode_matches_the_reference(root / "bundle-training-file", ids, tmask, faces, fmask, ref)
+
+
+def test_the_neutral_norm_flag_decides_for_the_forms_that_do_not_record_it(forms, tmp_path, caplog):
+    """The model wrapper and the bare state dict say nothing of neutral normalisation: the flag
+    decides the bundle's face preprocessing (what the export writes into the manifest)."""
+    import logging
+
+    from ugotme.export.bundle_writer import ExportOptions, _checkpoint_source
+
+    for form, on, mode in (("model wrapper", False, "none"), ("bare state dict", True, "uint8_wrap_delta_first_face")):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="ugotme.export.bundle_writer"):
+            src = _checkpoint_source(ExportOptions(out=tmp_path / form.replace(" ", "-"),
+                                                   checkpoint=forms["files"][form], fmt="reference",
+                                                   text_encoder_dir=forms["text_dir"], neutral_norm=on))
+        assert src.face is not None and src.face.neutral_normalisation == mode, form
+        said = f"--neutral-norm {'on' if on else 'off'}"
+        assert f"neutral normalisation {'on' if on else 'off'}: from the export flag ({said})" in caplog.text
+        assert said in src.notes["face_encoder"]
 
 
 def _exact_mode_matches_the_reference(path: Path, ids, tmask, faces, fmask, ref) -> None:

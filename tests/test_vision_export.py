@@ -140,12 +140,16 @@ def face_inputs(nets):
 def face_bundle(tmp_path_factory, face_inputs):
     from ugotme.export.inception_resnet_v1 import InceptionResnetV1
     from ugotme.export.vision_export import export_face_encoder
+    from ugotme.export import vision_export
+
     torch.manual_seed(0)
     model = InceptionResnetV1().eval()
     folder = tmp_path_factory.mktemp("face_bundle")
-    spec = export_face_encoder(model, folder, int8=True, calib_faces=face_inputs["calib"],
-                               real_faces=face_inputs["real"], trained=False,
-                               weights_source="random init (test)")
+    with pytest.MonkeyPatch.context() as mp:  # one recipe is enough to see the gate reject (each costs ~10 s)
+        mp.setattr(vision_export, "FACE_INT8_RECIPES", vision_export.FACE_INT8_RECIPES[:1])
+        spec = export_face_encoder(model, folder, int8=True, calib_faces=face_inputs["calib"],
+                                   real_faces=face_inputs["real"], trained=False,
+                                   weights_source="random init (test)")
     return folder, spec, model
 
 
