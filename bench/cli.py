@@ -18,6 +18,8 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from ugotme import cli_args
 from typing import Any, Optional, Sequence
 
 log = logging.getLogger(__name__)
@@ -73,55 +75,57 @@ class BenchOptions:
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     p = sub.add_parser("bench", help="latency benchmarks of bundles vs the PyTorch baseline",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bundle", type=Path, action="append", required=True, metavar="DIR",
+    p.add_argument("--bundle", type=cli_args.existing_dir, action="append", required=True, metavar="DIR",
                    help="bundle folder (repeat to compare bundles in one run)")
     p.add_argument("--quick", action="store_true",
                    help="few runs, short stream, few baseline frames: checks that everything runs")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write the JSON report here")
-    p.add_argument("--plot", type=Path, metavar="FILE.png", help="write the latency box plots here")
-    p.add_argument("--soak", type=float, default=0.0, metavar="MINUTES",
+    p.add_argument("--json", type=cli_args.writable_file, metavar="FILE", help="write the JSON report here")
+    p.add_argument("--plot", type=cli_args.writable_file, metavar="FILE.png", help="write the latency box plots here")
+    p.add_argument("--soak", type=cli_args.non_negative_float, default=0.0, metavar="MINUTES",
                    help="after the timed turns keep streaming with a turn every --turn-seconds for this "
                         "long and report the server's RSS growth (default 0: off)")
     p.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True,
                    help="also run the same weights in PyTorch eager (needs the export extra; default on)")
-    p.add_argument("--threads", type=int, default=2,
+    p.add_argument("--threads", type=cli_args.positive_int, default=2,
                    help="intra-op threads of the per-stage sessions and of torch (default 2); the "
                         "end-to-end server uses the engine's defaults (turn 2, vision 1)")
     p.add_argument("--parts", default=",".join(PARTS),
                    help=f"comma-separated subset of {','.join(PARTS)} (default all)")
-    p.add_argument("--turns", type=int, default=None, help="timed turns per bundle (default 20, quick 3)")
-    p.add_argument("--turn-seconds", type=float, default=4.0,
+    p.add_argument("--turns", type=cli_args.positive_int, default=None,
+                   help="timed turns per bundle (default 20, quick 3)")
+    p.add_argument("--turn-seconds", type=cli_args.positive_float, default=4.0,
                    help="seconds between turns = each turn's frame window (4 s = 100 frames at 25 FPS)")
     p.add_argument("--precision", default="auto", choices=["auto", "fp32", "int8"],
                    help="precision of the end-to-end server (auto: int8 where the bundle kept it)")
-    p.add_argument("--baseline-turns", type=int, default=None,
+    p.add_argument("--baseline-turns", type=cli_args.positive_int, default=None,
                    help="timed baseline turns per bundle (default 2, quick 1): each computes up to 100 "
                         "frames in torch eager and takes tens of seconds on 2 cores")
     p.add_argument("--exact-view", action="store_true",
                    help="for each dynamic-padding bundle also run the end-to-end stream on an exact-padding "
                         "view of it (256 tokens, 100 face slots: the reference-exact mode's cost, same graphs)")
     p.add_argument("--use-faces", default="always", choices=["auto", "always", "never"],
-                   help="the server's EngineOptions.use_faces (default always: the whole face path runs and "
+                   help="the server's --use-faces (default always: the whole face path runs and "
                         "feeds the fusion even with an untrained face encoder, so the latency is the full "
                         "path's; auto answers untrained bundles from text alone)")
-    p.add_argument("--partial-match", type=float, default=None, metavar="RATE",
+    p.add_argument("--partial-match", type=cli_args.fraction, default=None, metavar="RATE",
                    help="after the cold turns, as many turns again preceded by interim transcripts "
                         "(turn_partial) whose last one equals the final text with this probability (e.g. 0.8; "
                         "otherwise it lacks the last word): rows for matched and differing turns. Default: off")
-    p.add_argument("--partial-lead", type=float, default=0.6, metavar="SECONDS",
+    p.add_argument("--partial-lead", type=cli_args.non_negative_float, default=0.6, metavar="SECONDS",
                    help="with --partial-match: the last partial comes this long before the turn (a streaming "
                         "ASR's endpointing silence; default 0.6 s; the two before it 0.4 s and 1 s earlier)")
-    p.add_argument("--quiet-turns", type=int, default=None,
+    p.add_argument("--quiet-turns", type=cli_args.non_negative_int, default=None,
                    help="timed turns before any frame is streamed (the turn path with the vision worker idle; "
                         "default 3, quick 2; 0: skip)")
     p.add_argument("--record", choices=["all", "turns", "none"], default=None,
                    help="also run the end-to-end stream with the server recording its sessions "
                         "(serve --record, --record-frames as given) into a temporary folder: rows "
                         "labelled '(record MODE)' beside the unrecorded ones")
-    p.add_argument("--meld-dir", type=Path, default=None,
+    p.add_argument("--meld-dir", type=cli_args.existing_dir, default=None,
                    help="MELD csv folder for real dialogue text (default $UGOTME_MELD_DIR, else "
                         "../shared/data/meld from the working directory or the checkout)")
-    p.add_argument("--server-log", type=Path, default=None, help="append the server process's log here")
+    p.add_argument("--server-log", type=cli_args.writable_file, default=None,
+                   help="append the server process's log here")
     p.set_defaults(func=_run_cli)
 
 

@@ -13,6 +13,8 @@ import logging
 import time
 from pathlib import Path
 
+from ugotme import cli_args
+
 log = logging.getLogger(__name__)
 
 VARIANTS = ("reference", "masked")
@@ -40,14 +42,14 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     src.add_argument("--paper-size", action="store_true",
                      help="the paper's sizes (RoBERTa-large-shaped text encoder, MELD-trained BPE "
                           "tokenizer), random weights, marked untrained: for latency work only")
-    src.add_argument("--checkpoint", type=Path, metavar="CKPT",
+    src.add_argument("--checkpoint", type=cli_args.existing_file, metavar="CKPT",
                      help="a trained VL2E checkpoint (ours, or the paper's reference format)")
     p.add_argument("--format", dest="fmt", choices=FORMATS, default="auto",
                    help="checkpoint format; 'reference' files need --text-encoder")
-    p.add_argument("--text-encoder", type=Path, metavar="DIR",
+    p.add_argument("--text-encoder", type=cli_args.existing_dir, metavar="DIR",
                    help="local Hugging Face folder of the text encoder (config.json and tokenizer files); "
                         "required for reference checkpoints and for our checkpoints not on MiniLM")
-    p.add_argument("--face-encoder-weights", type=Path, metavar="FILE",
+    p.add_argument("--face-encoder-weights", type=cli_args.existing_file, metavar="FILE",
                    help="InceptionResnetV1 state dict (e.g. facenet-pytorch's VGGFace2 file) replacing the "
                         "source's face encoder")
     p.add_argument("--trust-pickle", action="store_true",
@@ -69,7 +71,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--int8", action="store_true",
                    help="also build int8 graphs (dynamic int8 text encoder/fusion, static QDQ CNNs); each "
                         "kept only if it passes its accuracy gate against fp32 (about 2-4x faster)")
-    p.add_argument("--meld-dir", type=Path, metavar="DIR",
+    p.add_argument("--meld-dir", type=cli_args.existing_dir, metavar="DIR",
                    help="folder of MELD *_sent_emo.csv for the real-text gates (and the paper-size BPE); "
                         "default $UGOTME_MELD_DIR or ../shared/data/meld if present")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")

@@ -12,6 +12,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from ugotme import cli_args
+
 log = logging.getLogger(__name__)
 
 
@@ -35,25 +37,27 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
                     "4e-7, 20 epochs); 'cpu' freezes the text encoder below its top layers (cached "
                     "once), uses a narrow fusion head and bfloat16 autocast. Explicit flags override "
                     "the preset.")
-    p.add_argument("--meld", required=True, type=Path, help="folder with {train,dev}_sent_emo.csv")
-    p.add_argument("--text-encoder", required=True, type=Path,
+    p.add_argument("--meld", required=True, type=cli_args.existing_dir, help="folder with {train,dev}_sent_emo.csv")
+    p.add_argument("--text-encoder", required=True, type=cli_args.existing_dir,
                    help="local Hugging Face model folder of the text encoder (e.g. MiniLM)")
     p.add_argument("--out", required=True, type=Path, help="checkpoint file to write (best dev model)")
-    p.add_argument("--faces", type=Path, default=None,
+    p.add_argument("--faces", type=cli_args.existing_dir, default=None,
                    help="face sequences from `ugotme extract-faces`, one folder per split: "
                         "DIR/train/dia{D}_utt{U}.npz and DIR/dev/... (MELD clip names repeat across "
                         "splits); without: text only (face mask 0)")
-    p.add_argument("--preset", choices=["paper", "cpu"], default="cpu")
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--accumulation", type=int, help="gradient accumulation steps")
-    p.add_argument("--lr", type=float, help="learning rate of the pretrained parameters")
-    p.add_argument("--lr-new", type=float, help="learning rate of the new (fusion) layers")
-    p.add_argument("--weight-decay", type=float)
-    p.add_argument("--warmup", type=float, help="warm-up fraction of the optimizer steps")
-    p.add_argument("--grad-clip", type=float)
+    p.add_argument("--preset", choices=["paper", "cpu"], default="cpu",
+                   help="paper: the paper's training settings (20 epochs, AdamW lr 4e-7); cpu: 3 epochs "
+                        "with higher learning rates, for 2 cores")
+    p.add_argument("--epochs", type=cli_args.positive_int, help="default: the --preset's value")
+    p.add_argument("--batch-size", type=cli_args.positive_int, help="default: the --preset's value")
+    p.add_argument("--accumulation", type=cli_args.positive_int, help="gradient accumulation steps")
+    p.add_argument("--lr", type=cli_args.positive_float, help="learning rate of the pretrained parameters")
+    p.add_argument("--lr-new", type=cli_args.positive_float, help="learning rate of the new (fusion) layers")
+    p.add_argument("--weight-decay", type=cli_args.non_negative_float, help="default: the --preset's value")
+    p.add_argument("--warmup", type=cli_args.non_negative_float, help="warm-up fraction of the optimizer steps")
+    p.add_argument("--grad-clip", type=cli_args.positive_float, help="default: the --preset's value")
     p.add_argument("--seed", type=int, default=42)
-    p.add_argument("--train-text-layers", type=int,
+    p.add_argument("--train-text-layers", type=cli_args.non_negative_int,
                    help="train only the top N text-encoder layers (the rest is frozen and its states "
                         "cached once); -1 trains all (no cache, much slower on CPU)")
     p.add_argument("--train-face-encoder", action=argparse.BooleanOptionalAction, default=None)
@@ -61,27 +65,27 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
                    help="reference: padding-dependent as the paper's code (needs --padding exact); "
                         "masked: key-padding masks everywhere, dynamic lengths are exact")
     p.add_argument("--padding", choices=["dynamic", "exact"])
-    p.add_argument("--hidden", type=int, help="fusion width")
-    p.add_argument("--heads", type=int)
-    p.add_argument("--ffn", type=int)
-    p.add_argument("--vision-layers", type=int)
-    p.add_argument("--cross-layers", type=int)
-    p.add_argument("--dropout", type=float)
-    p.add_argument("--max-tokens", type=int)
-    p.add_argument("--context-turns", type=int)
-    p.add_argument("--average-last", type=int,
+    p.add_argument("--hidden", type=cli_args.positive_int, help="fusion width")
+    p.add_argument("--heads", type=cli_args.positive_int, help="default: the --preset's value")
+    p.add_argument("--ffn", type=cli_args.positive_int, help="default: the --preset's value")
+    p.add_argument("--vision-layers", type=cli_args.non_negative_int, help="default: the --preset's value")
+    p.add_argument("--cross-layers", type=cli_args.non_negative_int, help="default: the --preset's value")
+    p.add_argument("--dropout", type=cli_args.non_negative_float, help="default: the --preset's value")
+    p.add_argument("--max-tokens", type=cli_args.positive_int, help="default: the --preset's value")
+    p.add_argument("--context-turns", type=cli_args.non_negative_int, help="default: the --preset's value")
+    p.add_argument("--average-last", type=cli_args.non_negative_int,
                    help="after the last epoch, also evaluate the mean of the weights at the ends of "
                         "the last N epochs and keep it when its dev weighted-F1 is the best; 0: off "
                         "(preset cpu: 2)")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
                    help="bfloat16 autocast (fast on CPUs with AMX/AVX512-BF16; fp32 master weights)")
-    p.add_argument("--limit-dialogues", type=int, default=0,
+    p.add_argument("--limit-dialogues", type=cli_args.non_negative_int, default=0,
                    help="use only the first N dialogues of each split (smoke runs, tests)")
-    p.add_argument("--threads", type=int, default=2,
+    p.add_argument("--threads", type=cli_args.positive_int, default=2,
                    help="torch threads (on a 2-core machine shared with other jobs, 1 is faster)")
-    p.add_argument("--log-every", type=int, default=50, help="optimizer steps between progress lines")
+    p.add_argument("--log-every", type=cli_args.positive_int, default=50, help="optimizer steps between progress lines")
     p.add_argument("--resume", action="store_true", help="continue from <out>.state.pt")
-    p.add_argument("--stop-after-epochs", type=int, default=0,
+    p.add_argument("--stop-after-epochs", type=cli_args.non_negative_int, default=0,
                    help="stop after N epochs of this invocation (continue later with --resume)")
     p.set_defaults(func=_run_train)
 
@@ -132,15 +136,15 @@ def _register_extract(sub: argparse._SubParsersAction) -> None:
         description="For MELD-style clips (dia{D}_utt{U}.mp4), run the bundle's MTCNN detector, the "
                     "active-speaker rule and the face crop, and write one <clip>.npz per clip "
                     "(uint8 RGB crops, no pickle). Torch-free.")
-    p.add_argument("--videos", required=True, type=Path, help="folder of dia{D}_utt{U}.mp4 clips")
+    p.add_argument("--videos", required=True, type=cli_args.existing_dir, help="folder of dia{D}_utt{U}.mp4 clips")
     p.add_argument("--out", required=True, type=Path, help="folder for the .npz face sequences")
-    p.add_argument("--bundle", required=True, type=Path, help="an exported bundle (its MTCNN graphs)")
-    p.add_argument("--max-frames", type=int, default=None, help="default: the manifest's (100)")
-    p.add_argument("--stride", type=int, default=1, help="use every n-th video frame")
-    p.add_argument("--detect-max-side", type=int, default=640,
+    p.add_argument("--bundle", required=True, type=cli_args.existing_dir, help="an exported bundle (its MTCNN graphs)")
+    p.add_argument("--max-frames", type=cli_args.positive_int, default=None, help="default: the manifest's (100)")
+    p.add_argument("--stride", type=cli_args.positive_int, default=1, help="use every n-th video frame")
+    p.add_argument("--detect-max-side", type=cli_args.non_negative_int, default=640,
                    help="detect on a copy shrunk to this longer side (0: full size); crops come from "
                         "the full frame. Faster; misses faces smaller than ~40 px in 720p.")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=cli_args.positive_int, default=1)
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=_run_extract)
 
@@ -171,21 +175,24 @@ def _register_eval(sub: argparse._SubParsersAction) -> None:
         description="Run an exported bundle through the torch-free runtime Engine over every MELD "
                     "dialogue in order (each utterance with its previous turns as context; reset "
                     "between dialogues) and print per-class F1 and weighted-F1 in the paper's layout.")
-    p.add_argument("--bundle", required=True, type=Path)
-    p.add_argument("--meld", required=True, type=Path)
-    p.add_argument("--split", choices=["dev", "test", "train"], default="test")
-    p.add_argument("--videos", type=Path, default=None,
+    p.add_argument("--bundle", required=True, type=cli_args.existing_dir, help="an exported bundle folder")
+    p.add_argument("--meld", required=True, type=cli_args.existing_dir,
+                   help="folder with the MELD {train,dev,test}_sent_emo.csv transcripts")
+    p.add_argument("--split", choices=["dev", "test", "train"], default="test", help="which MELD split to score")
+    p.add_argument("--videos", type=cli_args.existing_dir, default=None,
                    help="MELD clips dia{D}_utt{U}.mp4: their frames go through the engine's detector, "
                         "speaker rule and face encoder as deployed (without: text only)")
-    p.add_argument("--predictions", type=Path, default=None, help="write per-utterance predictions CSV")
+    p.add_argument("--predictions", type=cli_args.writable_file, default=None,
+                   help="write per-utterance predictions CSV")
     p.add_argument("--prompt", choices=["training", "deployment"], default="training",
                    help="training: speaker names as the paper trains and evaluates; deployment: the "
                         "runtime's default prompt (no speaker names)")
     p.add_argument("--precision", choices=["fp32", "int8", "auto"], default="fp32",
                    help="which graph files of the bundle to run (int8 where the bundle kept them)")
-    p.add_argument("--limit-dialogues", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
+    p.add_argument("--limit-dialogues", type=cli_args.non_negative_int, default=0,
+                   help="score only the first N dialogues (0: all)")
+    p.add_argument("--threads", type=cli_args.positive_int, default=1, help="onnxruntime intra-op threads per graph")
+    p.add_argument("--json", type=cli_args.writable_file, default=None, help="write the figures as JSON")
     p.set_defaults(func=_run_eval)
 
 
@@ -218,7 +225,7 @@ def _register_pack(sub: argparse._SubParsersAction) -> None:
                     "float16; the base MiniLM comes from its package at export time) and "
                     "vl2e_default.json (config, seed, command, per-epoch figures) from a checkpoint "
                     "written by `ugotme train` with a partly frozen text encoder.")
-    p.add_argument("--checkpoint", required=True, type=Path)
+    p.add_argument("--checkpoint", required=True, type=cli_args.existing_file)
     p.add_argument("--out", type=Path, default=None, help="default: export/default_weights/vl2e_default.pt")
     p.set_defaults(func=_run_pack)
 
@@ -249,10 +256,10 @@ def _register_calibrate(sub: argparse._SubParsersAction) -> None:
                     "(coordinate ascent, export/calibrate.py), report a two-fold cross-validation "
                     "over dev dialogues, add the offsets to the classifier bias and save the result "
                     "(our checkpoint format, the fit recorded) to --out.")
-    p.add_argument("--checkpoint", required=True, type=Path)
-    p.add_argument("--meld", required=True, type=Path, help="folder with dev_sent_emo.csv")
+    p.add_argument("--checkpoint", required=True, type=cli_args.existing_file)
+    p.add_argument("--meld", required=True, type=cli_args.existing_dir, help="folder with dev_sent_emo.csv")
     p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=cli_args.positive_int, default=2)
     p.set_defaults(func=_run_calibrate)
 
 

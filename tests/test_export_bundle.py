@@ -223,18 +223,24 @@ def test_cli_flags_parse_into_options(tmp_path):
     from ugotme.cli import build_parser
     from ugotme.export.cli import options_from_args
 
+    ckpt, text_dir, face_pt, meld = tmp_path / "c.pt", tmp_path / "dir", tmp_path / "f.pt", tmp_path / "m"
+    for f in (ckpt, face_pt):
+        f.write_bytes(b"")
+    for d in (text_dir, meld):
+        d.mkdir()
     args = build_parser().parse_args([
-        "export", "--checkpoint", "c.pt", "--format", "reference", "--text-encoder", "dir", "--trust-pickle",
-        "--variant", "reference", "--padding", "dynamic", "--int8", "--out", str(tmp_path / "o"),
-        "--overwrite", "--name", "n", "--version", "2", "--face-encoder-weights", "f.pt", "--meld-dir", "m",
-        "--neutral-norm", "off"])
+        "export", "--checkpoint", str(ckpt), "--format", "reference", "--text-encoder", str(text_dir),
+        "--trust-pickle", "--variant", "reference", "--padding", "dynamic", "--int8", "--out", str(tmp_path / "o"),
+        "--overwrite", "--name", "n", "--version", "2", "--face-encoder-weights", str(face_pt), "--meld-dir",
+        str(meld), "--neutral-norm", "off"])
     o = options_from_args(args)
     assert (o.checkpoint, o.fmt, o.text_encoder_dir, o.trust_pickle, o.variant, o.padding, o.int8,
             o.overwrite, o.name, o.version, o.face_encoder_weights, o.meld_dir, o.neutral_norm) == (
-        Path("c.pt"), "reference", Path("dir"), True, "reference", "dynamic", True, True, "n", "2",
-        Path("f.pt"), Path("m"), False)
-    assert options_from_args(build_parser().parse_args(["export", "--checkpoint", "c.pt", "--out", "o"])
+        ckpt, "reference", text_dir, True, "reference", "dynamic", True, True, "n", "2", face_pt, meld, False)
+    assert options_from_args(build_parser().parse_args(["export", "--checkpoint", str(ckpt), "--out", "o"])
                              ).neutral_norm is None
+    with pytest.raises(SystemExit):  # a checkpoint that is not there: refused before anything loads
+        build_parser().parse_args(["export", "--checkpoint", str(tmp_path / "missing.pt"), "--out", "o"])
     with pytest.raises(SystemExit):
         build_parser().parse_args(["export", "--default", "--paper-size", "--out", "x"])
 
