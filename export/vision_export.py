@@ -331,9 +331,9 @@ FACE_INT8_RECIPES: tuple[tuple[str, tuple[str, ...], float | None], ...] = (
     ("the six stem convolutions, repeat_1 and mixed_6a kept float, MinMax ranges",
      ("/conv2d_", "/repeat_1/", "/mixed_6a/"), None),
 )
-# The percentile calibrator keeps every activation of every calibration input in memory, so it
-# sees at most this many (evenly spaced) inputs; memory and gate figures in docs/BENCHMARKS.md.
-PERCENTILE_CALIB_MAX = 96
+# Both calibrators keep every activation of every calibration input in memory, so each recipe sees
+# at most this many (evenly spaced) inputs; memory and gate figures in docs/BENCHMARKS.md.
+CALIB_MAX_INPUTS = 96
 
 
 def real_face_inputs(image: np.ndarray | None = None, *, count: int = 8, seed: int = 0,
@@ -422,8 +422,8 @@ def export_face_encoder(model: torch.nn.Module, bundle_dir: Path, *, int8: bool,
     e32 = session_outputs(path, {in_name: real_faces})[0]
     for k, (recipe, keep_fp32, percentile) in enumerate(FACE_INT8_RECIPES):  # the first that passes is kept
         calib = calib_faces
-        if percentile is not None and len(calib) > PERCENTILE_CALIB_MAX:  # it holds every activation
-            calib = calib[np.linspace(0, len(calib) - 1, PERCENTILE_CALIB_MAX).round().astype(int)]
+        if len(calib) > CALIB_MAX_INPUTS:  # the calibrator holds every activation
+            calib = calib[np.linspace(0, len(calib) - 1, CALIB_MAX_INPUTS).round().astype(int)]
         if len(calib) >= 8:  # equal batches (the histogram calibrator needs one shape)
             calib = calib[:len(calib) // 8 * 8]
         path8 = quantize_static_qdq(path, bundle_dir / rel8, in_name, _chunks(calib, 8),
