@@ -26,14 +26,13 @@ lines: UTF-8, a byte-order mark skipped, errors naming FILE:LINE). A human turn'
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Optional, TextIO
 
 from ugotme.strict_json import decode
-from ugotme.turns_file import json_lines, rename_keys
+from ugotme.turns_file import json_line, json_lines, rename_keys
 
 DEFAULT_DURATION_S = 2.0
 ALIASES = {"end": "at", "from_robot": "robot"}  # `ugotme infer`'s names for the same keys
@@ -67,16 +66,8 @@ class ScriptTurn:
 
 def parse_line(line: str, where: str = "line") -> Optional[ScriptTurn]:
     """One script line -> ScriptTurn (None for blank and comment lines)."""
-    line = line.strip()
-    if not line or line.startswith("#"):
-        return None
-    try:
-        obj = json.loads(line)
-    except json.JSONDecodeError as exc:
-        raise ScriptError(f"{where}: not JSON: {exc}") from exc
-    if not isinstance(obj, dict):
-        raise ScriptError(f"{where}: expected an object")
-    return parse_object(obj, where)
+    obj = json_line(line, where, ScriptError)
+    return None if obj is None else parse_object(obj, where)
 
 
 def parse_object(obj: dict, where: str) -> ScriptTurn:

@@ -81,17 +81,22 @@ def test_int8_weights_are_seven_bit_so_no_kernel_can_saturate(tmp_path):
     assert np.max(np.abs(got - want)) < 0.03 * np.max(np.abs(want))
 
 
+def _conv_file(tmp_path, w: np.ndarray, size: int):
+    """A one-Conv graph (3 x size x size in, ``w``'s output channels out, same padding) saved to disk."""
+    graph = helper.make_graph([helper.make_node("Conv", ["x", "W"], ["y"], pads=[1, 1, 1, 1])], "conv",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, size, size])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, len(w), size, size])],
+                              [numpy_helper.from_array(w, "W")])
+    src = tmp_path / "conv.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(src))
+    return src
+
+
 def test_static_qdq_weights_are_seven_bit_too(tmp_path):
     from ugotme.export.quantization import MAX_ABS_INT8_WEIGHT, quantize_static_qdq
 
     rng = np.random.default_rng(1)
-    w = rng.uniform(-1, 1, (8, 3, 3, 3)).astype(np.float32)
-    graph = helper.make_graph([helper.make_node("Conv", ["x", "W"], ["y"], pads=[1, 1, 1, 1])], "conv",
-                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 16, 16])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 8, 16, 16])],
-                              [numpy_helper.from_array(w, "W")])
-    src = tmp_path / "conv.onnx"
-    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(src))
+    src = _conv_file(tmp_path, rng.uniform(-1, 1, (8, 3, 3, 3)).astype(np.float32), 16)
     calib = [rng.uniform(-1, 1, (1, 3, 16, 16)).astype(np.float32) for _ in range(6)]
     out = quantize_static_qdq(src, tmp_path / "conv.int8.onnx", "x", calib)
     weights = _int8_weights(onnx.load(str(out)))
@@ -105,13 +110,7 @@ def test_static_calibration_reads_every_input(tmp_path):
     from ugotme.export.quantization import quantize_static_qdq
 
     rng = np.random.default_rng(2)
-    w = rng.uniform(-1, 1, (4, 3, 3, 3)).astype(np.float32)
-    graph = helper.make_graph([helper.make_node("Conv", ["x", "W"], ["y"], pads=[1, 1, 1, 1])], "conv",
-                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 8, 8])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4, 8, 8])],
-                              [numpy_helper.from_array(w, "W")])
-    src = tmp_path / "conv.onnx"
-    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(src))
+    src = _conv_file(tmp_path, rng.uniform(-1, 1, (4, 3, 3, 3)).astype(np.float32), 8)
     calib = [np.full((1, 3, 8, 8), 100.0, np.float32)] + [rng.uniform(0, 1, (1, 3, 8, 8)).astype(np.float32)
                                                           for _ in range(8)]
     out = quantize_static_qdq(src, tmp_path / "conv.int8.onnx", "x", calib, preprocess=False)

@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-__all__ = ["TurnsFileError", "json_lines", "rename_keys"]
+__all__ = ["TurnsFileError", "json_lines", "json_line", "rename_keys"]
 
 _BOM = b"\xef\xbb\xbf"
 
@@ -36,15 +36,24 @@ def json_lines(path: Path, fail: Callable[[str], Exception] = TurnsFileError) ->
             line = raw.decode("utf-8").strip()
         except UnicodeDecodeError as exc:
             raise fail(f"{where}: not UTF-8 (byte 0x{raw[exc.start]:02x} at column {exc.start + 1})") from None
-        if not line or line.startswith("#"):
-            continue
-        try:
-            obj = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise fail(f"{where}: not JSON: {exc}") from None
-        if not isinstance(obj, dict):
-            raise fail(f"{where}: expected a JSON object, got {type(obj).__name__}")
-        yield n, obj
+        obj = json_line(line, where, fail)
+        if obj is not None:
+            yield n, obj
+
+
+def json_line(line: str, where: str, fail: Callable[[str], Exception] = TurnsFileError) -> dict[str, Any] | None:
+    """One line's JSON object; None for a blank or ``#`` comment line; ``fail(message)`` naming ``where``
+    for anything else (the robot's stdin lines are read with it too)."""
+    line = line.strip()
+    if not line or line.startswith("#"):
+        return None
+    try:
+        obj = json.loads(line)
+    except json.JSONDecodeError as exc:
+        raise fail(f"{where}: not JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise fail(f"{where}: expected a JSON object, got {type(obj).__name__}")
+    return obj
 
 
 def rename_keys(obj: dict[str, Any], aliases: dict[str, str], where: str,
