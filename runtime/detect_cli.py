@@ -136,5 +136,6 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--threads", type=cli_args.positive_int, default=2,
                    help="onnxruntime intra-op threads per graph")
     p.add_argument("--precision", choices=("auto", "fp32", "int8"), default="auto",
-                   help="graph precision: auto takes int8 where the bundle kept it")
+                   help="graph precision: auto takes int8 where the bundle kept it and it passes its "
+                        "self-check on this CPU (`ugotme check`)")
     p.set_defaults(func=_run_args)

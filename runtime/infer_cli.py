@@ -159,7 +159,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--turns", type=cli_args.existing_file, required=True,
                    help="turns file, JSON lines: text, start (or duration), end[, speaker, from_robot, person_id]")
     p.add_argument("--precision", choices=["auto", "fp32", "int8"], default="auto",
-                   help="auto: int8 where the bundle kept it (passed its accuracy gate)")
+                   help="auto: int8 where the bundle kept it (passed its accuracy gate) and it passes its "
+                        "self-check on this CPU, else fp32")
     p.add_argument("--frame-format", choices=["jpeg", "bgr8"], default="jpeg",
                    help="jpeg: re-encode frames as the robot's camera sends them; bgr8: raw (more memory)")
     p.add_argument("--jpeg-quality", type=cli_args.quality, default=90,

@@ -77,7 +77,8 @@ def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     p.add_argument("--insecure", action="store_true",
                    help="allow a non-loopback bind WITHOUT authentication or encryption (logged)")
     p.add_argument("--precision", choices=("auto", "fp32", "int8"), default="auto",
-                   help="auto: int8 where the bundle kept it (passed its accuracy gate), else fp32")
+                   help="auto: int8 where the bundle kept it (passed its accuracy gate) and it passes its "
+                        "self-check on this CPU (`ugotme check`), else fp32")
     p.add_argument("--max-message-mb", type=cli_args.positive_float, default=P.MAX_MESSAGE_BYTES / 2**20,
                    help="largest message accepted (a raw 1280x720 frame is 2.7 MB)")
     p.add_argument("--max-frame-mb", type=cli_args.positive_float, default=DEFAULT_MAX_FRAME_BYTES / 2**20,
