@@ -17,17 +17,6 @@ _DISTS = ("ugotme", "numpy", "onnxruntime", "opencv-python-headless", "tokenizer
           "transformers", "onnx", "facenet-pytorch")
 
 
-def cpu_model() -> str:
-    """The ``model name`` line of /proc/cpuinfo (platform.processor() elsewhere)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def load_average() -> tuple[float, float, float]:
     try:
         return os.getloadavg()
@@ -51,10 +40,6 @@ def machine_info() -> dict[str, Any]:
     from ugotme.runtime.cpu import this_cpu
 
     cpu = this_cpu()
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count() or 0
     mem_total = 0.0
     try:
         for line in Path("/proc/meminfo").read_text(encoding="utf-8").splitlines():
@@ -62,8 +47,8 @@ def machine_info() -> dict[str, Any]:
                 mem_total = int(line.split()[1]) / 1024.0
     except (OSError, ValueError, IndexError):
         pass
-    return {"cpu_model": cpu_model(), "cpu_isa_flags": sorted(cpu.flags), "int8_kernel": cpu.kernel.value,
-            "int8_kernel_label": cpu.kernel.label, "logical_cores": os.cpu_count() or 0, "usable_cores": usable,
+    return {"cpu_model": cpu.model, "cpu_isa_flags": sorted(cpu.flags), "int8_kernel": cpu.kernel.value,
+            "int8_kernel_label": cpu.kernel.label, "logical_cores": os.cpu_count() or 0, "usable_cores": cpu.cores,
             "memory_mb": round(mem_total, 1), "platform": platform.platform(),
             "load_average_1_5_15": [round(x, 2) for x in load_average()]}
 
