@@ -33,8 +33,8 @@ import cv2
 import numpy as np
 
 from ugotme.runtime.errors import UGotMeError
-from ugotme.runtime.manifest import Manifest
-from ugotme.runtime.text import pad_batch
+from ugotme.runtime.bundle.manifest import Manifest
+from ugotme.runtime.text.prompt import pad_batch
 
 from .dialogue import DialogueText, tokens_of_length
 from .report import Row, latency_row
@@ -147,7 +147,7 @@ class TorchBaseline:
     """The torch VL2E of a bundle plus TorchMTCNN (see the module docstring)."""
 
     def __init__(self, model: Any, manifest: Manifest, label: str) -> None:
-        from ugotme.export.mtcnn_torch import TorchMTCNN
+        from ugotme.export.models.mtcnn_torch import TorchMTCNN
 
         self.model = model.eval()
         self.manifest = manifest
@@ -161,7 +161,7 @@ class TorchBaseline:
         try:
             import torch  # noqa: F401
 
-            from ugotme.export.bundle_writer import ExportOptions, _load_source
+            from ugotme.export.graphs.bundle_writer import ExportOptions, _load_source
         except ImportError as exc:
             raise BaselineUnavailable(f"the PyTorch baseline needs the export extra: {exc}") from exc
         manifest = Manifest.load(Path(bundle_dir))
@@ -193,10 +193,10 @@ class TorchBaseline:
         """Max |torch - onnx fp32| of text states, face embeddings and fusion logits on real inputs."""
         import torch
 
-        from ugotme.runtime.face_encoder import FaceEncoder
-        from ugotme.runtime.fusion import Fusion, pad_faces
-        from ugotme.runtime.manifest import ROLE_FACE, ROLE_FUSION, ROLE_TEXT
-        from ugotme.runtime.text_encoder import TextEncoder
+        from ugotme.runtime.vision.face_encoder import FaceEncoder
+        from ugotme.runtime.turn.fusion import Fusion, pad_faces
+        from ugotme.runtime.bundle.manifest import ROLE_FACE, ROLE_FUSION, ROLE_TEXT
+        from ugotme.runtime.text.encoder import TextEncoder
 
         m = self.manifest
         ids = tokens_of_length(ours.tokenizer, inputs.text, 32)

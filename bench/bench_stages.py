@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ugotme.bench.frames import SIZES
-from ugotme.runtime.manifest import ROLE_FACE, ROLE_FUSION, ROLE_TEXT
+from ugotme.runtime.bundle.manifest import ROLE_FACE, ROLE_FUSION, ROLE_TEXT
 
 TEXT_LENGTHS = (64, 128, 256)
 PRECISIONS = ("fp32", "int8")
@@ -28,7 +28,7 @@ def _info(benchmark, stages, **kw) -> None:
 
 @pytest.mark.parametrize("size", list(SIZES))
 def test_jpeg_decode(benchmark, stages, stage_inputs, size):
-    from ugotme.runtime.jpeg import decode_frame
+    from ugotme.runtime.frames.decode import decode_frame
 
     frames = itertools.cycle(stage_inputs.jpegs[size])
     _info(benchmark, stages, size=size)
@@ -47,7 +47,7 @@ def test_mtcnn_ours(benchmark, stages, stage_inputs, size):
 def test_mtcnn_torch_eager(benchmark, stages, stage_inputs, bench_threads, size):
     pytest.importorskip("torch")
     from ugotme.bench.baseline import pin_torch_threads
-    from ugotme.export.mtcnn_torch import TorchMTCNN
+    from ugotme.export.models.mtcnn_torch import TorchMTCNN
 
     pin_torch_threads(bench_threads)
     mtcnn = TorchMTCNN(config=stages.manifest.detector)
@@ -59,7 +59,7 @@ def test_mtcnn_torch_eager(benchmark, stages, stage_inputs, bench_threads, size)
 @pytest.mark.parametrize("precision", PRECISIONS)
 @pytest.mark.parametrize("batch", [1, 8])
 def test_face_encoder(benchmark, stages, stage_inputs, precision, batch):
-    from ugotme.runtime.face_encoder import FaceEncoder
+    from ugotme.runtime.vision.face_encoder import FaceEncoder
 
     _need(stages, ROLE_FACE, precision)
     enc = FaceEncoder(stages.session(ROLE_FACE, precision), stages.manifest.graphs[ROLE_FACE], max_batch=64)
@@ -72,7 +72,7 @@ def test_face_encoder(benchmark, stages, stage_inputs, precision, batch):
 @pytest.mark.parametrize("tokens", TEXT_LENGTHS)
 def test_text_encoder(benchmark, stages, stage_inputs, precision, tokens):
     from ugotme.bench.dialogue import tokens_of_length
-    from ugotme.runtime.text_encoder import TextEncoder
+    from ugotme.runtime.text.encoder import TextEncoder
 
     _need(stages, ROLE_TEXT, precision)
     if tokens > stages.manifest.text.max_tokens:
@@ -87,10 +87,10 @@ def test_text_encoder(benchmark, stages, stage_inputs, precision, tokens):
 
 @pytest.mark.parametrize("precision", PRECISIONS)
 def test_fusion(benchmark, stages, stage_inputs, precision):
-    from ugotme.runtime.face_encoder import FaceEncoder
-    from ugotme.runtime.fusion import Fusion, pad_faces
-    from ugotme.runtime.text import pad_batch
-    from ugotme.runtime.text_encoder import TextEncoder
+    from ugotme.runtime.vision.face_encoder import FaceEncoder
+    from ugotme.runtime.turn.fusion import Fusion, pad_faces
+    from ugotme.runtime.text.prompt import pad_batch
+    from ugotme.runtime.text.encoder import TextEncoder
 
     _need(stages, ROLE_FUSION, precision)
     m = stages.manifest
@@ -108,7 +108,7 @@ def test_fusion(benchmark, stages, stage_inputs, precision):
 
 
 def test_policy(benchmark, stages):
-    from ugotme.runtime.policy import ExpressionPolicy
+    from ugotme.runtime.turn.policy import ExpressionPolicy
 
     policy = ExpressionPolicy(seed=0)
     _info(benchmark, stages)

@@ -162,7 +162,7 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
     import dataclasses
 
     from ugotme.runtime.engine import EngineOptions
-    from ugotme.runtime.manifest import Manifest
+    from ugotme.runtime.bundle.manifest import Manifest
     from .dialogue import load_dialogues
     from .machine import load_average, machine_info, versions
     from .report import format_table, write_json, write_plot
@@ -312,7 +312,7 @@ def _bench_exact_view(bundle: Path, opts: BenchOptions, text: Any, stream_opts: 
                       meta: dict[str, Any]) -> list:
     import tempfile
 
-    from ugotme.runtime.manifest import Manifest
+    from ugotme.runtime.bundle.manifest import Manifest
     from .padding_view import exact_padding_view
     from .streaming import run_stream
 

@@ -57,7 +57,7 @@ def dialogue_text():
 def stages(bundle_dir: Path, bench_threads: int):
     from ugotme.bench.cli import bundle_label
     from ugotme.bench.stages import OrtStages, StageOptions
-    from ugotme.runtime.manifest import Manifest
+    from ugotme.runtime.bundle.manifest import Manifest
 
     return OrtStages(bundle_dir, bundle_label(Manifest.load(bundle_dir)), StageOptions(threads=bench_threads))
 

@@ -14,7 +14,7 @@ from typing import Optional
 
 import numpy as np
 
-from ugotme.runtime.text import Tokenizer
+from ugotme.runtime.text.prompt import Tokenizer
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +65,7 @@ def load_dialogues(meld_dir: Optional[Path] = None) -> DialogueText:
     if folder is None:
         log.warning("no MELD folder found: benchmark turns use built-in dialogue lines")
         return DialogueText([list(_FALLBACK)], "built-in dialogue lines (no MELD folder)")
-    from ugotme.export.meld import read_split
+    from ugotme.export.training.meld import read_split
 
     dialogues = [[u.text for u in d.utterances] for d in read_split(folder, "dev")]
     return DialogueText(dialogues, f"MELD dev transcripts ({folder / 'dev_sent_emo.csv'})")

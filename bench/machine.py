@@ -37,7 +37,7 @@ def versions() -> dict[str, str]:
 def machine_info() -> dict[str, Any]:
     """CPU model, ISA flags and the int8 kernel onnxruntime picks there, logical cores (all and
     usable by this process), memory, OS, load averages."""
-    from ugotme.runtime.cpu import this_cpu
+    from ugotme.runtime.bundle.cpu import this_cpu
 
     cpu = this_cpu()
     mem_total = 0.0

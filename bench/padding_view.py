@@ -17,7 +17,7 @@ import logging
 import os
 from pathlib import Path
 
-from ugotme.runtime.manifest import MANIFEST_NAME, Manifest
+from ugotme.runtime.bundle.manifest import MANIFEST_NAME, Manifest
 
 log = logging.getLogger(__name__)
 

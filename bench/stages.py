@@ -16,23 +16,22 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 import onnxruntime as ort
 
-from ugotme.runtime.active_speaker import TrackOptions
-from ugotme.runtime.bundle import check_graph
-from ugotme.runtime.face_encoder import FaceEncoder
-from ugotme.runtime.face_preprocess import FacePreprocessor, NeutralNormaliser
-from ugotme.runtime.fusion import Fusion, pad_faces
-from ugotme.runtime.jpeg import decode_frame
-from ugotme.runtime.manifest import (ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET, ROLE_RNET, ROLE_TEXT,
-                                Manifest)
+from ugotme.runtime.vision.active_speaker import TrackOptions
+from ugotme.runtime.bundle.loader import check_graph
+from ugotme.runtime.vision.face_encoder import FaceEncoder
+from ugotme.runtime.vision.face_preprocess import FacePreprocessor, NeutralNormaliser
+from ugotme.runtime.turn.fusion import Fusion, pad_faces
+from ugotme.runtime.frames.decode import decode_frame
+from ugotme.runtime.bundle.manifest import ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET, ROLE_RNET, ROLE_TEXT, Manifest
 from ugotme.runtime.engine import EngineOptions
-from ugotme.runtime.mtcnn import DetectorOptions, FaceDetector
-from ugotme.runtime.policy import ExpressionPolicy
-from ugotme.runtime.ring_buffer import FrameRing
-from ugotme.runtime.sessions import SessionOptions, make_session
-from ugotme.runtime.text import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch
-from ugotme.runtime.text_encoder import TextEncoder
-from ugotme.runtime.frame_store import FrameStore
-from ugotme.runtime.speculation import Speculation
+from ugotme.runtime.vision.mtcnn import DetectorOptions, FaceDetector
+from ugotme.runtime.turn.policy import ExpressionPolicy
+from ugotme.runtime.frames.ring import FrameRing
+from ugotme.runtime.bundle.sessions import SessionOptions, make_session
+from ugotme.runtime.text.prompt import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch
+from ugotme.runtime.text.encoder import TextEncoder
+from ugotme.runtime.frames.store import FrameStore
+from ugotme.runtime.vision.face_speculation import Speculation
 
 from .dialogue import DialogueText, tokens_of_length
 from .frames import SIZES, jpeg_frames

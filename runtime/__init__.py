@@ -3,8 +3,8 @@
 Imports only numpy, opencv-python-headless, onnxruntime, tokenizers and the standard library.
 """
 
-from .errors import FrameDecodeError, ManifestError, ProtocolError, TurnError, UGotMeError
-from .manifest import LABELS, Manifest
+from ugotme.runtime.errors import FrameDecodeError, ManifestError, ProtocolError, TurnError, UGotMeError
+from ugotme.runtime.bundle.manifest import LABELS, Manifest
 
 __all__ = ["FrameDecodeError", "LABELS", "Manifest", "ManifestError", "ProtocolError", "TurnError",
            "UGotMeError"]

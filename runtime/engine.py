@@ -51,32 +51,32 @@ from typing import Optional, Union
 
 import numpy as np
 
-from .active_speaker import TrackOptions
-from .bundle import Bundle, open_bundle
-from .engine_options import EngineOptions, faces_fused
-from .engine_stats import EngineStats, TurnTally
-from .errors import TurnError, UGotMeError
-from .face_encoder import FaceEncoder
-from .face_preprocess import FacePreprocessor, NeutralNormaliser
-from .frame_store import FrameStore, NeutralFaceError
-from .jpeg import decode_frame
-from .manifest import ROLE_FACE, ROLE_TEXT, Manifest
-from .mtcnn import DetectorOptions, FaceDetector
-from .notes import Note, NoteCode
-from .policy import ExpressionPolicy
-from .results import StageTimings, TurnResult
-from .ring_buffer import FrameRing
-from .sessions import SessionOptions, make_session
-from .speculation import Speculation
-from .text import Turn
-from .text_encoder import TextEncoder
-from .text_speculation import PartialCounters, SpeculationSessions, TextSpeculator
-from .turn_faces import TurnFaceRequest, face_notes, turn_faces
-from .turn_path import TextStates, TurnPath
-from .turn_window import finite_seconds, turn_window
-from .utterance_hint import HintBoard, HintMatch, UtteranceHint
-from .vision_events import VisionListener
-from .vision_worker import Pause, VisionWorker, WorkerOptions
+from ugotme.runtime.vision.active_speaker import TrackOptions
+from ugotme.runtime.bundle.loader import Bundle, open_bundle
+from ugotme.runtime.options import EngineOptions, faces_fused
+from ugotme.runtime.stats import EngineStats, TurnTally
+from ugotme.runtime.errors import TurnError, UGotMeError
+from ugotme.runtime.vision.face_encoder import FaceEncoder
+from ugotme.runtime.vision.face_preprocess import FacePreprocessor, NeutralNormaliser
+from ugotme.runtime.frames.store import FrameStore, NeutralFaceError
+from ugotme.runtime.frames.decode import decode_frame
+from ugotme.runtime.bundle.manifest import ROLE_FACE, ROLE_TEXT, Manifest
+from ugotme.runtime.vision.mtcnn import DetectorOptions, FaceDetector
+from ugotme.runtime.notes import Note, NoteCode
+from ugotme.runtime.turn.policy import ExpressionPolicy
+from ugotme.runtime.results import StageTimings, TurnResult
+from ugotme.runtime.frames.ring import FrameRing
+from ugotme.runtime.bundle.sessions import SessionOptions, make_session
+from ugotme.runtime.vision.face_speculation import Speculation
+from ugotme.runtime.text.prompt import Turn
+from ugotme.runtime.text.encoder import TextEncoder
+from ugotme.runtime.text.speculation import PartialCounters, SpeculationSessions, TextSpeculator
+from ugotme.runtime.vision.turn_faces import TurnFaceRequest, face_notes, turn_faces
+from ugotme.runtime.turn.models import TextStates, TurnPath
+from ugotme.runtime.turn.window import finite_seconds, turn_window
+from ugotme.runtime.turn.hints import HintBoard, HintMatch, UtteranceHint
+from ugotme.runtime.vision.events import VisionListener
+from ugotme.runtime.scheduling.worker import Pause, VisionWorker, WorkerOptions
 
 log = logging.getLogger(__name__)
 

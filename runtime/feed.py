@@ -9,8 +9,8 @@ import logging
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Optional, Union
 
-from .errors import UGotMeError
-from .results import TurnResult
+from ugotme.runtime.errors import UGotMeError
+from ugotme.runtime.results import TurnResult
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-from .notes import Note
+from ugotme.runtime.notes import Note
 
 
 @dataclass

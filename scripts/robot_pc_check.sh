@@ -150,7 +150,7 @@ check_variant() {  # check_variant VARIANT
   for mod in torch onnx transformers; do
     if "$venv/bin/python" -c "import $mod" 2>/dev/null; then echo "$mod is installed" >&2; return 1; fi
   done
-  (cd "$WORK" && "$venv/bin/python" -c 'import sys, ugotme.runtime.text as t; sys.exit(not t.__file__.startswith(sys.prefix))') \
+  (cd "$WORK" && "$venv/bin/python" -c 'import sys, ugotme.runtime.text.prompt as t; sys.exit(not t.__file__.startswith(sys.prefix))') \
     || { echo "ugotme is not imported from the venv" >&2; return 1; }
   local msg
   case $variant in

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Optional, Sequence
 
-from ugotme.runtime.manifest import ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET, ROLE_RNET, ROLE_TEXT
+from ugotme.runtime.bundle.manifest import ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET, ROLE_RNET, ROLE_TEXT
 
 __all__ = ["AnswerSource", "answer_source", "engine_answer_source"]
 

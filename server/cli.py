@@ -17,8 +17,8 @@ import zmq
 from ugotme import cli_args
 from ugotme.cli_args import UsageError
 from ugotme.runtime.errors import UGotMeError
-from ugotme.runtime.jpeg import DEFAULT_MAX_PIXELS, MAX_SIDE
-from ugotme.runtime.ring_buffer import DEFAULT_MAX_FRAME_BYTES
+from ugotme.runtime.frames.decode import DEFAULT_MAX_PIXELS, MAX_SIDE
+from ugotme.runtime.frames.ring import DEFAULT_MAX_FRAME_BYTES
 from ugotme.wire import protocol as P
 
 from . import record_cli

@@ -18,8 +18,7 @@ from typing import Any, Optional, Sequence
 from ugotme.frame_formats import FORMAT_JPEG
 from ugotme.runtime.errors import FrameDecodeError, TurnError
 from ugotme.wire import protocol as P
-from ugotme.wire.compat import (CODE_SUCCESS, FAIL_REPLY, RESET_UTTERANCE, SILENT_REPLY, CompatRequest,
-                                parse_request)
+from ugotme.wire.compat import CODE_SUCCESS, FAIL_REPLY, RESET_UTTERANCE, SILENT_REPLY, CompatRequest, parse_request
 
 from .engine_api import EngineLike
 from .stats import ServerStats

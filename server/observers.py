@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from typing import Any, Optional, Protocol, Sequence
 
 from ugotme.runtime.results import TurnResult
-from ugotme.runtime.vision_events import FrameVision
+from ugotme.runtime.vision.events import FrameVision
 
 from .engine_api import Buffer, EngineLike
 

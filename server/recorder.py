@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Union
 
-from ugotme.runtime.vision_events import FrameVision
+from ugotme.runtime.vision.events import FrameVision
 
 from .observers import DialogueReset, FrameReceived, TurnAnswered, UtteranceBegan
 from .recording_format import FRAME_MODES, private_dir

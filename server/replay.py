@@ -113,7 +113,7 @@ class ReplaySummary:
 
 def replay_engine_options(meta: dict[str, Any], vision: str, precision: Optional[str], verify_hashes: bool) -> Any:
     """The recorded EngineOptions; ``exact``: with the worker and striding off (the module docstring)."""
-    from ugotme.runtime.engine_options import EngineOptions
+    from ugotme.runtime.options import EngineOptions
 
     known = {f.name for f in dataclasses.fields(EngineOptions)}
     recorded = {k: v for k, v in (meta.get("engine_options") or {}).items() if k in known}
@@ -194,7 +194,7 @@ def compare(recorded: dict[str, Any], outcome: TurnOutcome, table: dict[str, tup
 def replay_sessions(opts: ReplayOptions) -> tuple[list[SessionReplay], ReplaySummary]:
     """Replay every session of ``opts.recording`` (RecordingError when there is none)."""
     from ugotme.runtime.engine import Engine
-    from ugotme.runtime.policy import DEFAULT_EXPRESSIONS, load_table
+    from ugotme.runtime.turn.policy import DEFAULT_EXPRESSIONS, load_table
 
     out: list[SessionReplay] = []
     for path in session_dirs(opts.recording):

@@ -23,7 +23,7 @@ import zmq
 
 from ugotme import __version__
 from ugotme.frame_formats import FRAME_FORMATS
-from ugotme.runtime.manifest import LABELS
+from ugotme.runtime.bundle.manifest import LABELS
 from ugotme.wire import protocol as P
 from ugotme.wire.security import SecurityError, ServerCurve, start_authenticator
 

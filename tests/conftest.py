@@ -25,7 +25,7 @@ def default_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
         return Path(given)
     pytest.importorskip("torch")
     pytest.importorskip("transformers")
-    from ugotme.export.bundle_writer import ExportOptions, build_bundle
+    from ugotme.export.graphs.bundle_writer import ExportOptions, build_bundle
 
     out = tmp_path_factory.mktemp("default-bundle") / "bundle"
     meld = MELD_DIR.resolve() if (MELD_DIR / "dev_sent_emo.csv").is_file() else None

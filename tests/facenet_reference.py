@@ -9,7 +9,7 @@ detection never touches it).
 
 The stub's ``batched_nms`` follows torchvision's definition: per-group greedy NMS over boxes
 sorted by descending score (stable), IoU without the +1 pixel convention, suppress IoU > threshold.
-It is written separately from ``ugotme.export.mtcnn_torch.nms`` so that the reference does not
+It is written separately from ``ugotme.export.models.mtcnn_torch.nms`` so that the reference does not
 share our code.
 """
 
@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ugotme.export.mtcnn_nets import load_mtcnn_nets, mtcnn_weights_dir
-from ugotme.runtime.manifest import DetectorConfig
+from ugotme.export.models.mtcnn_nets import load_mtcnn_nets, mtcnn_weights_dir
+from ugotme.runtime.bundle.manifest import DetectorConfig
 
 
 def _nms(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float) -> torch.Tensor:

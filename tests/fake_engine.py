@@ -1,5 +1,5 @@
 """A small stand-in for ``ugotme.runtime.engine.Engine`` (the API in server/engine_api.py), so the
-server and robot-client tests run without a bundle. It really decodes frames (runtime/jpeg.py),
+server and robot-client tests run without a bundle. It really decodes frames (runtime/frames/decode.py),
 keeps a dialogue context, picks frames by timestamp and can simulate inference time."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 from ugotme.runtime.errors import FrameDecodeError, TurnError
-from ugotme.runtime.jpeg import FORMAT_JPEG, decode_frame, normalise_format
-from ugotme.runtime.manifest import LABELS
+from ugotme.runtime.frames.decode import FORMAT_JPEG, decode_frame, normalise_format
+from ugotme.runtime.bundle.manifest import LABELS
 from ugotme.runtime.results import StageTimings, TurnResult
 
 KEYWORDS = {"happy": "joy", "great": "joy", "sad": "sadness", "angry": "anger", "wow": "surprise",

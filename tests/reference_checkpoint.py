@@ -56,7 +56,7 @@ def randomize_(state: dict[str, torch.Tensor], seed: int = 0, scale: float = 0.0
 
 def reference_state_dict(text_dir: Path, seed: int = 0) -> dict[str, torch.Tensor]:
     """A random reference-layout state dict (small text encoder; config.json written to text_dir)."""
-    from ugotme.export.vl2e import VL2E, VL2EConfig
+    from ugotme.export.models.vl2e import VL2E, VL2EConfig
 
     hf = write_small_text_config(text_dir)
     torch.manual_seed(seed)
@@ -91,7 +91,7 @@ def add_fitting_tokenizer(text_dir: Path, meld_dir: Path) -> Any:
     900 tokens, pad id 1); returns its TokenizerRecord."""
     import json
 
-    from ugotme.export.tokenizer_export import train_meld_bpe
+    from ugotme.export.graphs.tokenizer import train_meld_bpe
 
     rec = train_meld_bpe(meld_dir, text_dir, vocab_size=900)
     assert rec.vocab_size <= SMALL_ROBERTA["vocab_size"] and rec.pad_id == 1

@@ -1,4 +1,4 @@
-"""Active-speaker choice and tracking (runtime/active_speaker.py).
+"""Active-speaker choice and tracking (runtime/vision/active_speaker.py).
 
 Synthetic FaceBoxes pin the rule down; real scenes composed from the astronaut photo check it
 end to end through the detector (those need torch to export the MTCNN graphs once).
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from ugotme.runtime.active_speaker import SpeakerTrack, TrackOptions, candidate_indices, choose_active
-from ugotme.runtime.manifest import DetectorConfig, FacePreprocess
+from ugotme.runtime.vision.active_speaker import SpeakerTrack, TrackOptions, candidate_indices, choose_active
+from ugotme.runtime.bundle.manifest import DetectorConfig, FacePreprocess
 from ugotme.runtime.results import FaceBox
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -109,7 +109,7 @@ def test_track_survives_a_missed_detection():
 
 @pytest.fixture(scope="module")
 def detector(mtcnn_dir):
-    from ugotme.runtime.mtcnn import FaceDetector
+    from ugotme.runtime.vision.mtcnn import FaceDetector
 
     return FaceDetector(*mtcnn_sessions(mtcnn_dir), DetectorConfig())
 

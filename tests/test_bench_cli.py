@@ -73,7 +73,7 @@ def test_quick_bench_writes_json_and_plot(face_stub, tmp_path, capsys):
     assert code == 0
     printed = capsys.readouterr().out
     assert "| bundle | row |" in printed and "| target |" in printed
-    from ugotme.runtime.cpu import this_cpu
+    from ugotme.runtime.bundle.cpu import this_cpu
     assert f"Measured on {this_cpu().model}" in printed and "int8 kernel" in printed  # where it ran
 
     data = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the JSON report"))

@@ -10,10 +10,10 @@ import pytest
 onnx = pytest.importorskip("onnx")
 
 from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
-from ugotme.runtime.bundle import open_bundle  # noqa: E402
+from ugotme.runtime.bundle.loader import open_bundle  # noqa: E402
 from ugotme.runtime.engine import Engine  # noqa: E402
 from ugotme.runtime.errors import ManifestError  # noqa: E402
-from ugotme.runtime.manifest import MANIFEST_NAME, sha256_file  # noqa: E402
+from ugotme.runtime.bundle.manifest import MANIFEST_NAME, sha256_file  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import pytest
 
 pytest.importorskip("torch")  # ugotme.export imports torch
 
-from ugotme.export.calibrate import cross_validate, fit_class_bias
+from ugotme.export.training.calibrate import cross_validate, fit_class_bias
 
 
 def test_offset_fixes_an_under_predicted_class():

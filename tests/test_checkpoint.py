@@ -14,12 +14,12 @@ pytestmark = pytest.mark.export
 torch = pytest.importorskip("torch")
 sys.path.insert(0, str(Path(__file__).parent))  # tests/reference_checkpoint.py
 pytest.importorskip("transformers")
-pytest.importorskip("ugotme.export.inception_resnet_v1")
+pytest.importorskip("ugotme.export.models.inception_resnet_v1")
 
 from reference_checkpoint import (N_WEBFACE_CLASSES, REFERENCE_TSV, OptStandIn,  # noqa: E402
                                   make_reference_checkpoint, read_reference_tsv,
                                   write_small_text_config)
-from ugotme.export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
+from ugotme.export.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
 
 
 def _inputs(seed: int = 0, tokens: int = 256, frames: int = 100):
@@ -106,7 +106,7 @@ def test_save_refuses_non_plain_extra(loaded_ref, tmp_path: Path):
 
 def test_training_file_with_foreign_objects_loads_without_opt_in(ref_files, caplog):
     """Foreign classes under opt/optimizer become inert stand-ins: no --trust-pickle needed."""
-    with caplog.at_level(logging.INFO, logger="ugotme.export.checkpoint"):
+    with caplog.at_level(logging.INFO, logger="ugotme.export.models.checkpoint"):
         lc = load_checkpoint(ref_files["pickled"], text_encoder_dir=ref_files["text_dir"])
     assert lc.fmt == "reference" and lc.form == "training file"
     assert lc.info["other_top_level_keys"] == ["opt", "optimizer"]
@@ -122,7 +122,7 @@ def test_foreign_objects_outside_opt_need_the_opt_in(ref_files, tmp_path: Path, 
     with pytest.raises(CheckpointError, match="--trust-pickle") as err:
         load_checkpoint(path, text_encoder_dir=ref_files["text_dir"])
     assert "reference_checkpoint.OptStandIn (at run)" in str(err.value)
-    with caplog.at_level(logging.WARNING, logger="ugotme.export.checkpoint"):
+    with caplog.at_level(logging.WARNING, logger="ugotme.export.models.checkpoint"):
         lc = load_checkpoint(path, text_encoder_dir=ref_files["text_dir"], allow_pickle=True)
     assert any("unpickling" in r.message for r in caplog.records)
     assert lc.fmt == "reference" and "run" in lc.info["other_top_level_keys"]

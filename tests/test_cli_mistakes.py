@@ -29,7 +29,7 @@ from stubs.make_stub_bundle import make_stub_bundle
 pytestmark = pytest.mark.timeout(120)
 
 ARG_SECONDS = 20.0  # generous: the machine is shared; no engine loads in any argument case
-ENGINE_MARKERS = ("ugotme.runtime.bundle", "engine ready")  # logged once a bundle starts loading
+ENGINE_MARKERS = ("ugotme.runtime.bundle.loader", "engine ready")  # logged once a bundle starts loading
 
 
 def ugotme(*args: str, timeout: float = 60.0, stdin: Optional[str] = None, env: Optional[dict] = None,
@@ -387,7 +387,7 @@ def test_an_unexpected_failure_is_one_line_unless_debug(tmp_path: Path) -> None:
 
 def test_the_readme_turns_example_reads_the_same_in_infer_and_robot(tmp_path: Path) -> None:
     from ugotme.robot_client.script import load_script
-    from ugotme.runtime.infer_cli import read_turns
+    from ugotme.runtime.cli.infer import read_turns
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
     section = readme.split("## Turns files", 1)[1]

@@ -79,9 +79,9 @@ def test_missing_bundle_is_built_with_the_default_export(monkeypatch: pytest.Mon
     pytest.importorskip("onnx")
     import dataclasses
 
-    import ugotme.export.bundle_writer as bw
+    import ugotme.export.graphs.bundle_writer as bw
     from stubs.make_stub_bundle import make_stub_bundle
-    from ugotme.runtime.manifest import DEFAULT_WEIGHTS_KEY, Manifest, sha256_file
+    from ugotme.runtime.bundle.manifest import DEFAULT_WEIGHTS_KEY, Manifest, sha256_file
     from ugotme.demo import ensure_bundle, shipped_default_weights
 
     weights = shipped_default_weights()

@@ -1,4 +1,4 @@
-"""`ugotme detect` (runtime/detect_cli.py) and bundle.open_graphs."""
+"""`ugotme detect` (runtime/cli/detect.py) and bundle.open_graphs."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 pytest.importorskip("onnx")  # the stub bundle is written with the onnx package
 
 from ugotme.cli import main
-from ugotme.runtime.bundle import BundleOptions, open_graphs
+from ugotme.runtime.bundle.loader import BundleOptions, open_graphs
 from ugotme.runtime.errors import ManifestError
 
 sys.path.insert(0, str(Path(__file__).parent))

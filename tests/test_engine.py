@@ -17,8 +17,8 @@ from stubs.make_stub_bundle import make_stub_bundle
 from ugotme.runtime.engine import Engine, EngineOptions, NeutralFaceError
 from ugotme.runtime.notes import Note, NoteCode
 from ugotme.runtime.errors import FrameDecodeError, TurnError
-from ugotme.runtime.manifest import LABELS
-from ugotme.runtime.policy import DEFAULT_EXPRESSIONS
+from ugotme.runtime.bundle.manifest import LABELS
+from ugotme.runtime.turn.policy import DEFAULT_EXPRESSIONS
 from vision_scenes import MTCNN_ROLES, canvas, mtcnn_dir, speaker_scene  # noqa: F401 (fixture)
 
 FPS = 25.0
@@ -90,8 +90,8 @@ def test_turn_without_frames_is_answered_from_text(stub_bundle):
 
 
 def test_turn_sessions_spin_inside_a_run_only_and_vision_sessions_never(stub_bundle):
-    from ugotme.runtime.bundle import open_bundle
-    from ugotme.runtime.manifest import ROLE_FUSION, ROLE_TEXT
+    from ugotme.runtime.bundle.loader import open_bundle
+    from ugotme.runtime.bundle.manifest import ROLE_FUSION, ROLE_TEXT
 
     def config(session, key):
         return session.get_session_options().get_session_config_entry(key)
@@ -357,7 +357,7 @@ def test_options_are_validated():
 def test_exact_and_dynamic_padding(tmp_path):
     """The stub fusion is the masked variant, so both paddings must give the same answer; the
     inputs' shapes follow FusionConfig.padding."""
-    from ugotme.runtime.fusion import pad_faces, softmax
+    from ugotme.runtime.turn.fusion import pad_faces, softmax
 
     answers = []
     for padding in ("exact", "dynamic"):

@@ -12,10 +12,10 @@ import pytest
 pytest.importorskip("onnx")
 
 from stubs.make_stub_bundle import make_stub_bundle
-from ugotme.export import meld
-from ugotme.export.evaluate import EvalOptions, evaluate_bundle
-from ugotme.export.metrics import f1_report
-from ugotme.runtime.manifest import LABELS
+from ugotme.export.training import meld
+from ugotme.export.training.evaluate import EvalOptions, evaluate_bundle
+from ugotme.export.training.metrics import f1_report
+from ugotme.runtime.bundle.manifest import LABELS
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"
 pytestmark = pytest.mark.skipif(not (MELD_DIR / "dev_sent_emo.csv").is_file(), reason="MELD csv absent")

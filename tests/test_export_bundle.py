@@ -13,11 +13,11 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
 from ugotme.cli import main as ugotme_main  # noqa: E402
-from ugotme.export import bundle_writer as bw  # noqa: E402
-from ugotme.export.checkpoint import CheckpointError  # noqa: E402
-from ugotme.runtime.bundle import BundleOptions, open_bundle  # noqa: E402
+from ugotme.export.graphs import bundle_writer as bw  # noqa: E402
+from ugotme.export.models.checkpoint import CheckpointError  # noqa: E402
+from ugotme.runtime.bundle.loader import BundleOptions, open_bundle  # noqa: E402
 from ugotme.runtime.errors import ManifestError  # noqa: E402
-from ugotme.runtime.manifest import (DEFAULT_WEIGHTS_KEY, GRAPH_ROLES, LABELS, Manifest, sha256_file,  # noqa: E402
+from ugotme.runtime.bundle.manifest import (DEFAULT_WEIGHTS_KEY, GRAPH_ROLES, LABELS, Manifest, sha256_file,  # noqa: E402
                                      verify_hashes)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -163,8 +163,8 @@ def test_text_encoder_folder_that_does_not_match_is_an_error(reference_ckpt, tmp
 
 
 def test_tokenizer_that_does_not_fit_the_encoder_is_an_error():
-    from ugotme.export.tokenizer_export import TokenizerRecord
-    from ugotme.export.vl2e import VL2EConfig
+    from ugotme.export.graphs.tokenizer import TokenizerRecord
+    from ugotme.export.models.vl2e import VL2EConfig
 
     cfg = VL2EConfig(text_hidden=64, pad_id=1, text_encoder_config={"vocab_size": 1000, "hidden_size": 64})
     rec = TokenizerRecord("tokenizer.json", "0" * 64, "x", 30522, 101, 102, 0, 103, "[MASK]")
@@ -192,8 +192,8 @@ def test_reference_checkpoint_without_opt_needs_the_neutral_norm_flag(reference_
 def test_default_weights_flags_come_from_checkpoint_metadata(tmp_path):
     from transformers import BertConfig
 
-    from ugotme.export.checkpoint import save_checkpoint
-    from ugotme.export.vl2e import VL2E, VL2EConfig
+    from ugotme.export.models.checkpoint import save_checkpoint
+    from ugotme.export.models.vl2e import VL2E, VL2EConfig
 
     hf = BertConfig(vocab_size=50, hidden_size=16, num_hidden_layers=1, num_attention_heads=2,
                     intermediate_size=32)
@@ -221,7 +221,7 @@ def test_options_need_exactly_one_source(tmp_path):
 
 def test_cli_flags_parse_into_options(tmp_path):
     from ugotme.cli import build_parser
-    from ugotme.export.cli import options_from_args
+    from ugotme.export.cli.export import options_from_args
 
     ckpt, text_dir, face_pt, meld = tmp_path / "c.pt", tmp_path / "dir", tmp_path / "f.pt", tmp_path / "m"
     for f in (ckpt, face_pt):
@@ -246,6 +246,6 @@ def test_cli_flags_parse_into_options(tmp_path):
 
 
 def test_export_cli_module_does_not_import_torch():
-    code = "import sys, ugotme.export.cli; print('torch' in sys.modules)"
+    code = "import sys, ugotme.export.cli.export; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

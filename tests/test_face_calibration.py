@@ -14,10 +14,10 @@ pytest.importorskip("skimage")
 if importlib.util.find_spec("facenet_pytorch") is None:
     pytest.skip("facenet-pytorch wheel not installed (MTCNN weights)", allow_module_level=True)
 
-from ugotme.export.face_calibration import (JITTER_CROPS, LFW_FACES, LFW_FIT,  # noqa: E402
+from ugotme.export.graphs.face_calibration import (JITTER_CROPS, LFW_FACES, LFW_FIT,  # noqa: E402
                                             embedding_spread, face_inputs, reestimate_batchnorm)
-from ugotme.export.inception_resnet_v1 import InceptionResnetV1  # noqa: E402
-from ugotme.runtime.manifest import FacePreprocess  # noqa: E402
+from ugotme.export.models.inception_resnet_v1 import InceptionResnetV1  # noqa: E402
+from ugotme.runtime.bundle.manifest import FacePreprocess  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +68,8 @@ def test_int8_of_the_reestimated_encoder_is_judged_on_real_faces(default_bundle)
     """The default bundle's face encoder is this very encoder (seed 0, BatchNorm re-estimated on the
     fit set, exported with int8): its int8 variant was judged by the real-faces gate, and carries a
     self-check sample of the gate's faces."""
-    from ugotme.export.vision_export import FACE_INT8_RECIPES
-    from ugotme.runtime.manifest import ROLE_FACE, Manifest
+    from ugotme.export.graphs.vision import FACE_INT8_RECIPES
+    from ugotme.runtime.bundle.manifest import ROLE_FACE, Manifest
 
     spec = Manifest.load(default_bundle).graphs[ROLE_FACE]
     assert "BatchNorm" in spec.weights_source or "BatchNorm" in spec.notes
@@ -86,7 +86,7 @@ def test_int8_of_the_reestimated_encoder_is_judged_on_real_faces(default_bundle)
 
 @pytest.mark.slow
 def test_a_rejected_recipe_falls_through_to_the_next(tmp_path, sets, monkeypatch):
-    from ugotme.export import vision_export
+    from ugotme.export.graphs import vision as vision_export
     first, _, third = vision_export.FACE_INT8_RECIPES
     monkeypatch.setattr(vision_export, "FACE_INT8_RECIPES", (first, third))
     torch.manual_seed(0)

@@ -1,4 +1,4 @@
-"""The face encoder wrapper (runtime/face_encoder.py): chunked batches and the checkpoint the
+"""The face encoder wrapper (runtime/vision/face_encoder.py): chunked batches and the checkpoint the
 vision worker uses to yield to a turn before each chunk (no torch: the stub bundle's encoder)."""
 
 from __future__ import annotations
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from stubs.make_stub_bundle import make_stub_bundle
-from ugotme.runtime.bundle import open_graphs
-from ugotme.runtime.face_encoder import FaceEncoder
-from ugotme.runtime.manifest import ROLE_FACE
+from ugotme.runtime.bundle.loader import open_graphs
+from ugotme.runtime.vision.face_encoder import FaceEncoder
+from ugotme.runtime.bundle.manifest import ROLE_FACE
 
 
 class _Yield(Exception):

@@ -1,4 +1,4 @@
-"""Face preprocessing (runtime/face_preprocess.py) against hand computations."""
+"""Face preprocessing (runtime/vision/face_preprocess.py) against hand computations."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from ugotme.runtime.errors import ManifestError
-from ugotme.runtime.face_preprocess import EmptyCropError, FacePreprocessor, NeutralNormaliser
-from ugotme.runtime.manifest import FacePreprocess
+from ugotme.runtime.vision.face_preprocess import EmptyCropError, FacePreprocessor, NeutralNormaliser
+from ugotme.runtime.bundle.manifest import FacePreprocess
 
 CFG = FacePreprocess()
 S = CFG.crop_size
@@ -158,8 +158,8 @@ def test_real_face_from_detector_box():
 
 
 def test_every_manifest_interpolation_has_a_filter():
-    from ugotme.runtime.face_preprocess import INTERPOLATIONS
-    from ugotme.runtime.manifest import INTERPOLATION_NAMES
+    from ugotme.runtime.vision.face_preprocess import INTERPOLATIONS
+    from ugotme.runtime.bundle.manifest import INTERPOLATION_NAMES
 
     assert tuple(INTERPOLATIONS) == INTERPOLATION_NAMES
 

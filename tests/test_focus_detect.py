@@ -13,12 +13,12 @@ pytest.importorskip("onnx")  # the stub bundle is written with onnx (not torch)
 
 from stubs.make_stub_bundle import make_stub_bundle
 from test_engine import FPS, jpeg, opts
-from ugotme.runtime import boxes as bx
+from ugotme.runtime.vision import boxes as bx
 from ugotme.runtime.engine import Engine, EngineOptions
 from ugotme.runtime.notes import NoteCode
-from ugotme.runtime.manifest import DetectorConfig, FacePreprocess
-from ugotme.runtime.mtcnn import FaceDetector
-from ugotme.runtime.speculation import focus_region
+from ugotme.runtime.bundle.manifest import DetectorConfig, FacePreprocess
+from ugotme.runtime.vision.mtcnn import FaceDetector
+from ugotme.runtime.vision.face_speculation import focus_region
 from vision_scenes import MTCNN_ROLES, mtcnn_dir, mtcnn_sessions, speaker_scene  # noqa: F401 (fixture)
 
 
@@ -206,9 +206,9 @@ def test_the_worker_encodes_no_more_faces_than_first_selection_uses(face_bundle,
 
 
 def test_an_unused_face_encoder_is_not_loaded(face_bundle):
-    from ugotme.runtime.bundle import open_bundle
+    from ugotme.runtime.bundle.loader import open_bundle
     from ugotme.runtime.errors import UGotMeError
-    from ugotme.runtime.manifest import GRAPH_ROLES, ROLE_FACE
+    from ugotme.runtime.bundle.manifest import GRAPH_ROLES, ROLE_FACE
 
     with Engine.from_bundle(face_bundle, opts(use_faces="never")) as eng:
         assert ROLE_FACE not in eng.loaded_graphs and len(eng.loaded_graphs) == len(GRAPH_ROLES) - 1

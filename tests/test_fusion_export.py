@@ -12,14 +12,14 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
 from ugotme.export.default_weights import minilm_dir as _minilm_dir  # noqa: E402
-from ugotme.export import fusion_export as fx  # noqa: E402
-from ugotme.export.onnx_io import ExportError, export_onnx  # noqa: E402
-from ugotme.export.text_export import export_text_encoder  # noqa: E402
-from ugotme.export.tokenizer_export import export_tokenizer  # noqa: E402
-from ugotme.export.vl2e import VL2E, VL2EConfig  # noqa: E402
-from ugotme.runtime.manifest import ROLE_FACE, graph_signature  # noqa: E402
-from ugotme.runtime.sessions import make_session  # noqa: E402
-from ugotme.runtime.text import Tokenizer, Turn, build_input_ids  # noqa: E402
+from ugotme.export.graphs import fusion as fx  # noqa: E402
+from ugotme.export.graphs.onnx_io import ExportError, export_onnx  # noqa: E402
+from ugotme.export.graphs.text import export_text_encoder  # noqa: E402
+from ugotme.export.graphs.tokenizer import export_tokenizer  # noqa: E402
+from ugotme.export.models.vl2e import VL2E, VL2EConfig  # noqa: E402
+from ugotme.runtime.bundle.manifest import ROLE_FACE, graph_signature  # noqa: E402
+from ugotme.runtime.bundle.sessions import make_session  # noqa: E402
+from ugotme.runtime.text.prompt import Tokenizer, Turn, build_input_ids  # noqa: E402
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"
 # Each test exports a fusion graph and runs its gates over real prompts (well over 30 s in all).
@@ -42,7 +42,7 @@ class TinyFaceEncoder(torch.nn.Module):
 
 def _dialogue() -> list[str]:
     if (MELD_DIR / "dev_sent_emo.csv").is_file():
-        from ugotme.export.meld import read_split
+        from ugotme.export.training.meld import read_split
 
         return [u.text for d in read_split(MELD_DIR, "dev")[:6] for u in d.utterances]
     pytest.skip(f"MELD transcripts not found in {MELD_DIR}")
@@ -112,7 +112,7 @@ def test_masked_dynamic_is_padding_invariant(pieces):
     # the runtime's pad_faces: real face slots vs the 100 padded slots, through the same graph
     import dataclasses
 
-    from ugotme.runtime.fusion import pad_faces
+    from ugotme.runtime.turn.fusion import pad_faces
     out, models, rows, _ = pieces
     states, tmask = fx.text_states_onnx(out / "text_encoder.onnx", rows[:1], models["masked"].config.pad_id, None)
     emb = np.random.default_rng(5).standard_normal((6, models["masked"].config.face_dim)).astype(np.float32)

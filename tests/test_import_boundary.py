@@ -49,7 +49,7 @@ def test_runtime_server_client_stay_torch_free(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["forbidden"] == [], f"torch-free modules pulled in {report['forbidden']}"
-    assert "ugotme.runtime.engine" in report["imported"] and "ugotme.runtime.text" in report["imported"]
+    assert "ugotme.runtime.engine" in report["imported"] and "ugotme.runtime.text.prompt" in report["imported"]
     assert report["emotion"] is not None
     assert report["failed"] == {}, f"modules that failed to import: {report['failed']}"
     assert set(PACKAGES) <= set(report["imported"])

@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from ugotme.export.inception_resnet_v1 import (REFERENCE_CLASSES, InceptionResnetV1,  # noqa: E402
+from ugotme.export.models.inception_resnet_v1 import (REFERENCE_CLASSES, InceptionResnetV1,  # noqa: E402
                                                WeightsFormatError, load_face_encoder_weights)
 
 TSV = Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "vl2e_reference_state_dict.tsv"

@@ -1,4 +1,4 @@
-"""Frame decoding (runtime/jpeg.py): JPEG and raw frames, zero-copy views, typed errors."""
+"""Frame decoding (runtime/frames/decode.py): JPEG and raw frames, zero-copy views, typed errors."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from ugotme.runtime.errors import FrameDecodeError
-from ugotme.runtime import jpeg as J
-from ugotme.runtime.jpeg import (BGR, DEFAULT_MAX_PIXELS, FORMAT_BGR8, FORMAT_JPEG, FORMAT_RGB8, MAX_SIDE, RGB,
-                                 channel_order_of, decode_frame, jpeg_size, normalise_format, to_rgb)
+from ugotme.runtime.frames import decode as J
+from ugotme.runtime.frames.decode import (BGR, DEFAULT_MAX_PIXELS, FORMAT_BGR8, FORMAT_JPEG, FORMAT_RGB8, MAX_SIDE, RGB,
+                                          channel_order_of, decode_frame, jpeg_size, normalise_format, to_rgb)
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from ugotme.export import meld
+from ugotme.export.training import meld
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"
 needs_meld = pytest.mark.skipif(not (MELD_DIR / "dev_sent_emo.csv").is_file(), reason="MELD csv absent")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from ugotme.export.metrics import confusion_matrix, f1_report, format_table, PAPER_ORDER
-from ugotme.runtime.manifest import LABELS
+from ugotme.export.training.metrics import confusion_matrix, f1_report, format_table, PAPER_ORDER
+from ugotme.runtime.bundle.manifest import LABELS
 
 
 def test_hand_worked_three_classes():

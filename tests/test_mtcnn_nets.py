@@ -14,10 +14,10 @@ if importlib.util.find_spec("facenet_pytorch") is None:
 
 from facenet_reference import FacenetReference, composed_scene, load_facenet_nets  # noqa: E402
 
-from ugotme.export import mtcnn_nets  # noqa: E402
-from ugotme.export.mtcnn_nets import WeightsNotFoundError, load_mtcnn_nets, mtcnn_weights_dir  # noqa: E402
-from ugotme.export.mtcnn_torch import ImageFormatError, TorchMTCNN, nms  # noqa: E402
-from ugotme.runtime.manifest import DetectorConfig  # noqa: E402
+from ugotme.export.models import mtcnn_nets  # noqa: E402
+from ugotme.export.models.mtcnn_nets import WeightsNotFoundError, load_mtcnn_nets, mtcnn_weights_dir  # noqa: E402
+from ugotme.export.models.mtcnn_torch import ImageFormatError, TorchMTCNN, nms  # noqa: E402
+from ugotme.runtime.bundle.manifest import DetectorConfig  # noqa: E402
 
 
 @pytest.fixture(scope="module")

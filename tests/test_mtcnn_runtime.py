@@ -1,4 +1,4 @@
-"""The torch-free MTCNN cascade (runtime/mtcnn.py, runtime/boxes.py).
+"""The torch-free MTCNN cascade (runtime/vision/mtcnn.py, runtime/vision/boxes.py).
 
 Unit tests of the box arithmetic run without torch. Parity tests compare the numpy/ONNX cascade
 with facenet-pytorch's real ``detect_face`` (tests/facenet_reference.py) and with our torch eager
@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ugotme.runtime import boxes as bx
-from ugotme.runtime.active_speaker import choose_active
-from ugotme.runtime.bundle import open_graphs
+from ugotme.runtime.vision import boxes as bx
+from ugotme.runtime.vision.active_speaker import choose_active
+from ugotme.runtime.bundle.loader import open_graphs
 from ugotme.runtime.errors import ManifestError
-from ugotme.runtime.manifest import DetectorConfig
-from ugotme.runtime.mtcnn import DetectorOptions, FaceDetector, pyramid_scales
+from ugotme.runtime.bundle.manifest import DetectorConfig
+from ugotme.runtime.vision.mtcnn import DetectorOptions, FaceDetector, pyramid_scales
 
 sys.path.insert(0, str(Path(__file__).parent))
 from vision_scenes import (MTCNN_ROLES, astronaut_rgb, canvas, mtcnn_dir, mtcnn_sessions,  # noqa: F401
@@ -238,7 +238,7 @@ def test_parity_with_facenet_detect_face(detector, facenet, scenes, name):
 
 def test_parity_with_torch_cascade(detector, scenes):
     pytest.importorskip("torch")
-    from ugotme.export.mtcnn_torch import TorchMTCNN
+    from ugotme.export.models.mtcnn_torch import TorchMTCNN
 
     ref = TorchMTCNN()
     rgb = scenes["scene_800x480"]

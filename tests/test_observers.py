@@ -1,4 +1,4 @@
-"""The observation contract (server/observers.py, runtime/vision_events.py): what a recorder or the
+"""The observation contract (server/observers.py, runtime/vision/events.py): what a recorder or the
 operator view receives, over real sockets and from a real engine's vision worker."""
 
 from __future__ import annotations

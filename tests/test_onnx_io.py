@@ -10,8 +10,8 @@ pytest.importorskip("torch")
 
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
-from ugotme.export.onnx_io import ExportError, externalize_weights, graph_file  # noqa: E402
-from ugotme.runtime.sessions import make_session  # noqa: E402
+from ugotme.export.graphs.onnx_io import ExportError, externalize_weights, graph_file  # noqa: E402
+from ugotme.runtime.bundle.sessions import make_session  # noqa: E402
 
 
 def _add_graph(path, weight: np.ndarray) -> None:

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from ugotme.runtime.errors import ManifestError
-from ugotme.runtime.manifest import (PAD_STATES_POSITIONAL, PAD_STATES_SHARED, ROLE_TEXT, Manifest)
-from ugotme.runtime.sessions import make_session
-from ugotme.runtime.text import Tokenizer, Turn, build_input_ids, pad_batch
-from ugotme.runtime.text_encoder import TextEncoder
+from ugotme.runtime.bundle.manifest import PAD_STATES_POSITIONAL, PAD_STATES_SHARED, ROLE_TEXT, Manifest
+from ugotme.runtime.bundle.sessions import make_session
+from ugotme.runtime.text.prompt import Tokenizer, Turn, build_input_ids, pad_batch
+from ugotme.runtime.text.encoder import TextEncoder
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"
 
@@ -34,7 +34,7 @@ class RecordingSession:
 def _meld_dialogues(n: int = 4) -> list[list[str]]:
     if not (MELD_DIR / "dev_sent_emo.csv").is_file():
         pytest.skip(f"MELD transcripts not found in {MELD_DIR}")
-    from ugotme.export.meld import read_split
+    from ugotme.export.training.meld import read_split
 
     return [[u.text for u in d.utterances] for d in read_split(MELD_DIR.resolve(), "dev")[:n]]
 
@@ -58,8 +58,8 @@ def roberta_text(tmp_path_factory):
     from transformers import AutoModel, RobertaConfig
 
     from reference_checkpoint import SMALL_ROBERTA
-    from ugotme.export import text_export as tx
-    from ugotme.export.tokenizer_export import train_meld_bpe
+    from ugotme.export.graphs import text as tx
+    from ugotme.export.graphs.tokenizer import train_meld_bpe
 
     dialogues = _meld_dialogues()
     out = tmp_path_factory.mktemp("roberta-text")
@@ -74,8 +74,8 @@ def roberta_text(tmp_path_factory):
 
 
 def test_roberta_pads_are_shared_and_the_short_run_gives_the_padded_numbers(roberta_text):
-    from ugotme.export.pad_states import PAD_STATES_TOLERANCE, measure_pad_states
-    from ugotme.export import text_export as tx
+    from ugotme.export.graphs.pad_states import PAD_STATES_TOLERANCE, measure_pad_states
+    from ugotme.export.graphs import text as tx
 
     out, spec, cfg, rows, model = roberta_text
     outcome = measure_pad_states(spec, out, cfg, rows, pad_to=256)
@@ -129,7 +129,7 @@ def test_a_mask_that_is_not_ids_not_pad_or_not_right_padded_is_refused(roberta_t
 
 
 def test_the_default_minilm_bundle_is_positional(default_bundle):
-    from ugotme.export.pad_states import measure_pad_states
+    from ugotme.export.graphs.pad_states import measure_pad_states
 
     m = Manifest.load(default_bundle)
     assert m.text.pad_states == PAD_STATES_POSITIONAL

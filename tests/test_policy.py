@@ -7,8 +7,8 @@ import json
 import pytest
 
 from ugotme.runtime.errors import ManifestError
-from ugotme.runtime.manifest import LABELS
-from ugotme.runtime.policy import DEFAULT_EXPRESSIONS, ExpressionPolicy
+from ugotme.runtime.bundle.manifest import LABELS
+from ugotme.runtime.turn.policy import DEFAULT_EXPRESSIONS, ExpressionPolicy
 
 
 def test_default_table_is_the_reference_animations():

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from ugotme.runtime.errors import ProtocolError
-from ugotme.runtime.manifest import LABELS
+from ugotme.runtime.bundle.manifest import LABELS
 from ugotme.wire import protocol as P
 
 JPEG_BYTES = b"\xff\xd8fake-jpeg\xff\xd9"
@@ -237,7 +237,7 @@ def test_documented_frame_format_spellings_are_what_the_runtime_reads() -> None:
 
     from ugotme.frame_formats import FRAME_FORMATS
     from ugotme.runtime.errors import FrameDecodeError
-    from ugotme.runtime.jpeg import normalise_format
+    from ugotme.runtime.frames.decode import normalise_format
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "PROTOCOL.md").read_text(encoding="utf-8")
     row = next(line for line in doc.splitlines() if line.startswith("| `format` | str |"))
@@ -252,7 +252,7 @@ def test_documented_frame_format_spellings_are_what_the_runtime_reads() -> None:
 
 
 # Frame content is judged once, by the runtime's frame check where the frame enters the engine
-# (runtime/ring_buffer.py, runtime/jpeg.py): the wire carries these, the ring refuses them.
+# (runtime/frames/ring.py, runtime/frames/decode.py): the wire carries these, the ring refuses them.
 FRAME_CONTENT_CASES = [
     dict(fmt="png", data=b"x"), dict(fmt="bgr8", data=b"xxx"),
     dict(fmt="rgb8", width=2, height=2, data=b"x" * 11),
@@ -263,7 +263,7 @@ FRAME_CONTENT_CASES = [
 @pytest.mark.parametrize("case", FRAME_CONTENT_CASES)
 def test_frame_content_is_carried_by_the_wire_and_refused_by_the_runtime(case):
     from ugotme.runtime.errors import FrameDecodeError
-    from ugotme.runtime.ring_buffer import FrameRing
+    from ugotme.runtime.frames.ring import FrameRing
 
     header = _frame(format=case["fmt"], width=case.get("width"), height=case.get("height"))
     msg = P.decode([header, case["data"]])

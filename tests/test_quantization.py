@@ -11,8 +11,8 @@ pytest.importorskip("torch")
 
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
-from ugotme.export.quantization import fold_initializer_identities, quantize_dynamic_int8  # noqa: E402
-from ugotme.runtime.sessions import make_session  # noqa: E402
+from ugotme.export.graphs.quantization import fold_initializer_identities, quantize_dynamic_int8  # noqa: E402
+from ugotme.runtime.bundle.sessions import make_session  # noqa: E402
 
 
 def _shared_weight_model(w: np.ndarray):
@@ -62,7 +62,7 @@ def test_int8_weights_are_seven_bit_so_no_kernel_can_saturate(tmp_path):
     """AVX2 and AVX-512BW sum u8 x s8 pairs in int16: 2 x 255 x 127 overflows it, 2 x 255 x 64 does
     not. Full-range weights and activations are where 8-bit weights go wrong there (13.6 % of
     max|y| on one MatMul, measured on an AMD EPYC Zen 3)."""
-    from ugotme.export.quantization import MAX_ABS_INT8_WEIGHT
+    from ugotme.export.graphs.quantization import MAX_ABS_INT8_WEIGHT
 
     rng = np.random.default_rng(0)
     w = rng.uniform(-1, 1, (256, 256)).astype(np.float32)
@@ -93,7 +93,7 @@ def _conv_file(tmp_path, w: np.ndarray, size: int):
 
 
 def test_static_qdq_weights_are_seven_bit_too(tmp_path):
-    from ugotme.export.quantization import MAX_ABS_INT8_WEIGHT, quantize_static_qdq
+    from ugotme.export.graphs.quantization import MAX_ABS_INT8_WEIGHT, quantize_static_qdq
 
     rng = np.random.default_rng(1)
     src = _conv_file(tmp_path, rng.uniform(-1, 1, (8, 3, 3, 3)).astype(np.float32), 16)
@@ -107,7 +107,7 @@ def test_static_calibration_reads_every_input(tmp_path):
     """The activation range comes from all calibration inputs, not only the last few (onnxruntime's
     CalibMaxIntermediateOutputs drops full groups of batches unread): one input far larger than
     the rest, placed first, must set the input's quantization scale."""
-    from ugotme.export.quantization import quantize_static_qdq
+    from ugotme.export.graphs.quantization import quantize_static_qdq
 
     rng = np.random.default_rng(2)
     src = _conv_file(tmp_path, rng.uniform(-1, 1, (4, 3, 3, 3)).astype(np.float32), 8)

@@ -10,13 +10,13 @@ import cv2
 import numpy as np
 import pytest
 
-from ugotme.runtime.face_preprocess import FacePreprocessor, NeutralNormaliser
-from ugotme.runtime.manifest import FacePreprocess
+from ugotme.runtime.vision.face_preprocess import FacePreprocessor, NeutralNormaliser
+from ugotme.runtime.bundle.manifest import FacePreprocess
 
 torch = pytest.importorskip("torch")
 Image = pytest.importorskip("PIL.Image")
 
-from ugotme.export.reference_preprocess import reference_face_preprocess  # noqa: E402
+from ugotme.export.models.reference_preprocess import reference_face_preprocess  # noqa: E402
 
 BOX = (180.9, 62.0, 268.7, 172.8)  # the astronaut's MTCNN box (see test_mtcnn_runtime)
 SIZE = 160

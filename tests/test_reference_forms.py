@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).parent))  # tests/reference_checkpoint.py
 from reference_checkpoint import (add_fitting_tokenizer, reference_state_dict,  # noqa: E402
                                   write_training_file)
 
-from ugotme.export.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
+from ugotme.export.models.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"
 NO_OMEGACONF = "import sys; sys.modules['omegaconf'] = None  # any 'import omegaconf' now fails\n"
@@ -63,7 +63,7 @@ def test_each_form_loads_without_omegaconf(forms):
             raise SystemExit("omegaconf is importable")
         except ImportError:
             pass
-        from ugotme.export.checkpoint import load_checkpoint
+        from ugotme.export.models.checkpoint import load_checkpoint
         files, text_dir = json.loads(sys.argv[1]), sys.argv[2]
         out = {}
         for form, path in files.items():
@@ -88,7 +88,7 @@ def test_each_form_loads_without_omegaconf(forms):
 
 
 def _logits_from_bundle(bundle_dir: Path, ids, tmask, faces, fmask) -> np.ndarray:
-    from ugotme.runtime.bundle import open_bundle
+    from ugotme.runtime.bundle.loader import open_bundle
 
     s = open_bundle(bundle_dir).sessions
     states = s["text_encoder"].run(None, {"input_ids": ids, "attention_mask": tmask})[0]
@@ -101,9 +101,9 @@ def _logits_from_bundle(bundle_dir: Path, ids, tmask, faces, fmask) -> np.ndarra
 @pytest.mark.slow
 def test_each_form_exports_without_omegaconf_and_matches_the_torch_forward(forms):
     """`ugotme export` (the README's command) on each form in an interpreter without omegaconf."""
-    from ugotme.export.reference_preprocess import REFERENCE_TEXT_REPLACEMENTS
-    from ugotme.runtime.manifest import Manifest
-    from ugotme.runtime.text import pad_batch
+    from ugotme.export.models.reference_preprocess import REFERENCE_TEXT_REPLACEMENTS
+    from ugotme.runtime.bundle.manifest import Manifest
+    from ugotme.runtime.text.prompt import pad_batch
 
     root, text_dir = forms["root"], forms["text_dir"]
     # One export: the training file, whose setting is read from the file (the other forms hold the
@@ -152,11 +152,11 @@ def test_the_neutral_norm_flag_decides_for_the_forms_that_do_not_record_it(forms
     decides the bundle's face preprocessing (what the export writes into the manifest)."""
     import logging
 
-    from ugotme.export.bundle_writer import ExportOptions, _checkpoint_source
+    from ugotme.export.graphs.bundle_writer import ExportOptions, _checkpoint_source
 
     for form, on, mode in (("model wrapper", False, "none"), ("bare state dict", True, "uint8_wrap_delta_first_face")):
         caplog.clear()
-        with caplog.at_level(logging.INFO, logger="ugotme.export.bundle_writer"):
+        with caplog.at_level(logging.INFO, logger="ugotme.export.graphs.bundle_writer"):
             src = _checkpoint_source(ExportOptions(out=tmp_path / form.replace(" ", "-"),
                                                    checkpoint=forms["files"][form], fmt="reference",
                                                    text_encoder_dir=forms["text_dir"], neutral_norm=on))
@@ -169,9 +169,9 @@ def test_the_neutral_norm_flag_decides_for_the_forms_that_do_not_record_it(forms
 def _exact_mode_matches_the_reference(path: Path, ids, tmask, faces, fmask, ref) -> None:
     """A reference checkpoint exports in exact mode (256 tokens, 100 slots), trained, its whole
     forward gated; RoBERTa's pads share one state, so the runtime's short run equals the padded one."""
-    from ugotme.runtime.bundle import open_bundle
-    from ugotme.runtime.manifest import PAD_STATES_SHARED, Manifest
-    from ugotme.runtime.text_encoder import TextEncoder
+    from ugotme.runtime.bundle.loader import open_bundle
+    from ugotme.runtime.bundle.manifest import PAD_STATES_SHARED, Manifest
+    from ugotme.runtime.text.encoder import TextEncoder
 
     m = Manifest.load(path)
     assert (m.fusion.variant, m.fusion.padding, m.fusion.text_tokens, m.fusion.max_frames) == \
@@ -243,7 +243,7 @@ def test_optimizer_state_is_not_read_into_memory(forms, tmp_path: Path):
     del big
     code = """
         import resource
-        from ugotme.export.checkpoint import load_checkpoint
+        from ugotme.export.models.checkpoint import load_checkpoint
         lc = load_checkpoint(sys.argv[1], text_encoder_dir=sys.argv[2])
         print(lc.form, ",".join(lc.info["other_top_level_keys"]),
               resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)

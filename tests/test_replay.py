@@ -148,7 +148,7 @@ def test_pruned_frames_replay_from_text_alone(recording: tuple[Path, list], bund
 def test_feed_is_the_one_input_path(bundles: tuple[Path, Path]) -> None:
     """feed: frames pushed in order, a refused frame skipped, a bad turn reported, a reset applied."""
     from ugotme.runtime.engine import Engine, EngineOptions
-    from ugotme.runtime import infer_cli
+    from ugotme.runtime.cli import infer as infer_cli
     from ugotme.server import replay
 
     assert infer_cli.feed is feed and replay.feed is feed  # `infer` and `replay` feed through it

@@ -11,8 +11,8 @@ import pytest
 from skimage import data as skdata
 
 from ugotme.runtime.errors import FrameDecodeError
-from ugotme.runtime.jpeg import decode_frame
-from ugotme.runtime.ring_buffer import FrameRing
+from ugotme.runtime.frames.decode import decode_frame
+from ugotme.runtime.frames.ring import FrameRing
 
 
 @pytest.fixture(scope="module")

@@ -16,15 +16,15 @@ onnx = pytest.importorskip("onnx")  # the stub bundle is written with onnx (not 
 from onnx import numpy_helper  # noqa: E402
 
 from stubs.make_stub_bundle import make_stub_bundle  # noqa: E402
-from ugotme.runtime.bundle import BundleOptions, LoadReason, open_bundle, open_graphs  # noqa: E402
-from ugotme.runtime.check_cli import EXIT_FALLBACK, EXIT_OK, CheckOptions, run  # noqa: E402
-from ugotme.runtime.cpu import Int8Kernel, int8_kernel, this_cpu  # noqa: E402
+from ugotme.runtime.bundle.loader import BundleOptions, LoadReason, open_bundle, open_graphs  # noqa: E402
+from ugotme.runtime.cli.check import EXIT_FALLBACK, EXIT_OK, CheckOptions, run  # noqa: E402
+from ugotme.runtime.bundle.cpu import Int8Kernel, int8_kernel, this_cpu  # noqa: E402
 from ugotme.runtime.engine import Engine, EngineOptions  # noqa: E402
 from ugotme.runtime.errors import ManifestError  # noqa: E402
-from ugotme.runtime.manifest import ROLE_FUSION, GateRecord, GraphFile, Manifest, SelfCheck, sha256_file  # noqa: E402
+from ugotme.runtime.bundle.manifest import ROLE_FUSION, GateRecord, GraphFile, Manifest, SelfCheck, sha256_file  # noqa: E402
 from ugotme.runtime.notes import NoteCode  # noqa: E402
-from ugotme.runtime.self_check import INPUT_PREFIX, REFERENCE_PREFIX, gate_value  # noqa: E402
-from ugotme.runtime.sessions import make_session  # noqa: E402
+from ugotme.runtime.bundle.self_check import INPUT_PREFIX, REFERENCE_PREFIX, gate_value  # noqa: E402
+from ugotme.runtime.bundle.sessions import make_session  # noqa: E402
 
 TOLERANCE = 1e-4  # max |logit| deviation the stub's self-check allows
 

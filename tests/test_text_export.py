@@ -11,11 +11,11 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
 from ugotme.export.default_weights import minilm_dir  # noqa: E402
-from ugotme.export import text_export as tx  # noqa: E402
-from ugotme.export.onnx_io import ExportError, run_onnx  # noqa: E402
-from ugotme.export.tokenizer_export import export_tokenizer, meld_texts  # noqa: E402
-from ugotme.runtime.manifest import ROLE_TEXT, graph_signature  # noqa: E402
-from ugotme.runtime.sessions import make_session  # noqa: E402
+from ugotme.export.graphs import text as tx  # noqa: E402
+from ugotme.export.graphs.onnx_io import ExportError, run_onnx  # noqa: E402
+from ugotme.export.graphs.tokenizer import export_tokenizer, meld_texts  # noqa: E402
+from ugotme.runtime.bundle.manifest import ROLE_TEXT, graph_signature  # noqa: E402
+from ugotme.runtime.bundle.sessions import make_session  # noqa: E402
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"
 
@@ -99,8 +99,8 @@ def test_int8_rejected_deletes_file_and_says_why(minilm_export, tmp_path, monkey
     outcome = tx.build_int8(tmp_path / "text_encoder.onnx", tmp_path / tx.INT8_FILE, num_heads=12,
                             hidden_size=384, real=real)
     assert not outcome.kept and outcome.status.startswith("rejected: ") and "cosine" in outcome.status
-    from ugotme.export.onnx_io import graph_file
-    from ugotme.runtime.manifest import GraphSpec
+    from ugotme.export.graphs.onnx_io import graph_file
+    from ugotme.runtime.bundle.manifest import GraphSpec
 
     spec = GraphSpec(inputs=[], outputs=[], files={"fp32": graph_file(tmp_path, "text_encoder.onnx", "fp32")},
                      trained=True, weights_source="x")
@@ -112,7 +112,7 @@ def test_int8_rejected_deletes_file_and_says_why(minilm_export, tmp_path, monkey
 def test_roberta_positions_from_ids_survive_export_with_left_and_right_padding(small_roberta, tmp_path):
     wrapper = tx.TextEncoderWrapper(small_roberta).eval()
     ex = [torch.from_numpy(a) for a in tx.random_batch(300, 1, batch=2, tokens=8, seed=1)]
-    from ugotme.export.onnx_io import export_onnx
+    from ugotme.export.graphs.onnx_io import export_onnx
 
     path = export_onnx(wrapper, ex, tmp_path / "t.onnx", graph_signature(ROLE_TEXT, text_hidden=32))
     ids, mask = tx.random_batch(300, 1, batch=3, tokens=20)

@@ -8,15 +8,14 @@ from pathlib import Path
 
 import pytest
 
-from ugotme.runtime.text import Tokenizer
+from ugotme.runtime.text.prompt import Tokenizer
 
 pytest.importorskip("transformers")
 pytest.importorskip("torch")  # ugotme.export.default_weights needs it
 
 from ugotme.export.default_weights import minilm_dir
-from ugotme.export.tokenizer_export import (ROBERTA_MASK, ROBERTA_SPECIALS,
-                                            TokenizerExportError, export_tokenizer, meld_texts,
-                                            tokens_per_word, train_meld_bpe)
+from ugotme.export.graphs.tokenizer import (ROBERTA_MASK, ROBERTA_SPECIALS, TokenizerExportError, export_tokenizer,
+                                            meld_texts, tokens_per_word, train_meld_bpe)
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"
 

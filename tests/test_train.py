@@ -14,12 +14,12 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
-from ugotme.export import meld  # noqa: E402
-from ugotme.export.train import (PRESETS, Example, TrainError, TrainOptions, build_examples,  # noqa: E402
+from ugotme.export.training import meld  # noqa: E402
+from ugotme.export.training.train import (PRESETS, Example, TrainError, TrainOptions, build_examples,  # noqa: E402
                                  cosine_with_warmup, load_text_encoder, options_for_preset, state_path,
                                  text_config_for, train)
-from ugotme.export.train_data import TextStateCache, encoder_layers, pad_ids  # noqa: E402
-from ugotme.export.train_runner import additive_mask  # noqa: E402
+from ugotme.export.training.data import TextStateCache, encoder_layers, pad_ids  # noqa: E402
+from ugotme.export.training.runner import additive_mask  # noqa: E402
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"
 needs_meld = pytest.mark.skipif(not (MELD_DIR / "train_sent_emo.csv").is_file(), reason="MELD csv absent")
@@ -103,7 +103,7 @@ def test_cached_bottom_plus_top_layers_equals_full_encoder():
 
 @pytest.mark.slow
 def test_tiny_run_writes_loadable_checkpoint(runs):
-    from ugotme.export.checkpoint import load_checkpoint
+    from ugotme.export.models.checkpoint import load_checkpoint
 
     full = runs["full"]
     assert [h.epoch for h in full.history] == [1, 2]
@@ -168,7 +168,7 @@ def test_checkpoint_averaging_is_the_mean_of_the_last_epochs(runs):
 
 
 def test_averaging_sums_round_trip_and_restore(tmp_path):
-    from ugotme.export.train_state import Averaging
+    from ugotme.export.training.state import Averaging
 
     lin = torch.nn.Linear(3, 2)
     params = dict(lin.named_parameters())
@@ -212,8 +212,8 @@ def test_average_last_options():
 def test_options_hold_the_architecture_once():
     """Size flags change the preset's VL2EConfig; records round-trip, and flat records of runs
     from before TrainOptions.model read into it (options newer than a record: their defaults)."""
-    from ugotme.export.train_options import MODEL_FIELDS
-    from ugotme.export.vl2e import VL2EConfig
+    from ugotme.export.training.options import MODEL_FIELDS
+    from ugotme.export.models.vl2e import VL2EConfig
 
     base = dict(meld_dir="m", text_encoder_dir="t", out="o")
     cpu = options_for_preset("cpu", **base)
@@ -238,7 +238,7 @@ def test_options_hold_the_architecture_once():
 
 def test_resume_reads_flat_state_records(tmp_path):
     """A state file of a run from before TrainOptions.model (flat hidden/ffn/max_tokens options)."""
-    from ugotme.export.train_state import STATE_FORMAT, read_state
+    from ugotme.export.training.state import STATE_FORMAT, read_state
 
     opts = options_for_preset("cpu", meld_dir="m", text_encoder_dir="t", out=str(tmp_path / "o.pt"), ffn=64)
     record = opts.to_dict()
@@ -256,8 +256,8 @@ def test_resume_reads_flat_state_records(tmp_path):
 def test_default_bundle_fusion_is_the_cpu_preset(monkeypatch, tmp_path):
     """The untrained default bundle has the cpu preset's fusion sizes; the note says which, from the
     config used (and the trained default's from its own config)."""
-    from ugotme.export import bundle_writer as bw
-    from ugotme.export.train_options import describe_sizes
+    from ugotme.export.graphs import bundle_writer as bw
+    from ugotme.export.training.options import describe_sizes
 
     cpu = PRESETS["cpu"]["model"]
     shipped = bw.default_weights()
@@ -290,7 +290,7 @@ def test_resume_refuses_other_options(runs):
 
 @pytest.mark.slow
 def test_default_weights_pack_and_rebuild(runs, tmp_path):
-    from ugotme.export.checkpoint import load_checkpoint
+    from ugotme.export.models.checkpoint import load_checkpoint
     from ugotme.export.default_weights import load_default_weights, pack_default_weights, read_partial
 
     ckpt = Path(runs["full"].checkpoint)
@@ -346,9 +346,9 @@ def test_cli_train_tiny(tmp_path):
 
 
 def test_calibrate_adds_dev_fitted_offsets_to_the_classifier(runs, tmp_path):
-    from ugotme.export.calibrate import calibrate_checkpoint
-    from ugotme.export.checkpoint import load_checkpoint
-    from ugotme.export.train import TrainError
+    from ugotme.export.training.calibrate import calibrate_checkpoint
+    from ugotme.export.models.checkpoint import load_checkpoint
+    from ugotme.export.training.train import TrainError
 
     src = Path(runs["full"].checkpoint)
     fit = calibrate_checkpoint(src, MELD_DIR, tmp_path / "cal.pt", threads=1)

@@ -12,11 +12,11 @@ import cv2
 import numpy as np
 import pytest
 
-from ugotme.runtime.bundle import open_bundle
+from ugotme.runtime.bundle.loader import open_bundle
 from ugotme.runtime.engine import Engine, EngineOptions
-from ugotme.runtime.face_encoder import FaceEncoder
-from ugotme.runtime.manifest import ROLE_FACE
-from ugotme.runtime.mtcnn import FaceDetector, pyramid_scales
+from ugotme.runtime.vision.face_encoder import FaceEncoder
+from ugotme.runtime.bundle.manifest import ROLE_FACE
+from ugotme.runtime.vision.mtcnn import FaceDetector, pyramid_scales
 from vision_scenes import speaker_scene
 
 FPS = 25.0

@@ -17,7 +17,7 @@ from fake_engine import FakeEngine
 from sse_client import SSEReader, http_get
 from test_server import link_to, push, wait_for
 from ugotme.runtime.results import FaceBox
-from ugotme.runtime.vision_events import FrameVision
+from ugotme.runtime.vision.events import FrameVision
 from ugotme.server.observers import DialogueReset, FrameReceived, TurnAnswered
 from ugotme.server.server import Server, ServerOptions
 from ugotme.server.view import OperatorView, ViewOptions, view_token

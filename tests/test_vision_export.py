@@ -16,14 +16,14 @@ if importlib.util.find_spec("facenet_pytorch") is None:
 
 from facenet_reference import composed_scene  # noqa: E402
 
-from ugotme.export.mtcnn_nets import load_mtcnn_nets  # noqa: E402
-from ugotme.export.mtcnn_torch import TorchMTCNN  # noqa: E402
-from ugotme.export.onnx_io import ExportError, require  # noqa: E402
-from ugotme.export.vision_export import (OrtNet, _parity_gates, box_agreement_gate,  # noqa: E402
+from ugotme.export.models.mtcnn_nets import load_mtcnn_nets  # noqa: E402
+from ugotme.export.models.mtcnn_torch import TorchMTCNN  # noqa: E402
+from ugotme.export.graphs.onnx_io import ExportError, require  # noqa: E402
+from ugotme.export.graphs.vision import (OrtNet, _parity_gates, box_agreement_gate,  # noqa: E402
                                          export_mtcnn, graph_name)
-from ugotme.runtime.manifest import (ROLE_ONET, ROLE_PNET, ROLE_RNET, graph_signature,  # noqa: E402
+from ugotme.runtime.bundle.manifest import (ROLE_ONET, ROLE_PNET, ROLE_RNET, graph_signature,  # noqa: E402
                                      sha256_file)
-from ugotme.runtime.sessions import make_session  # noqa: E402
+from ugotme.runtime.bundle.sessions import make_session  # noqa: E402
 
 MTCNN_ROLES = (ROLE_PNET, ROLE_RNET, ROLE_ONET)
 
@@ -130,7 +130,7 @@ def test_box_agreement_gate():
 
 @pytest.fixture(scope="module")
 def face_inputs(nets):
-    from ugotme.export.vision_export import real_face_inputs
+    from ugotme.export.graphs.vision import real_face_inputs
     det = TorchMTCNN(nets)
     return {"real": real_face_inputs(count=3, seed=11, detector=det),
             "calib": real_face_inputs(count=4, seed=12, detector=det)}
@@ -138,9 +138,9 @@ def face_inputs(nets):
 
 @pytest.fixture(scope="module")
 def face_bundle(tmp_path_factory, face_inputs):
-    from ugotme.export.inception_resnet_v1 import InceptionResnetV1
-    from ugotme.export.vision_export import export_face_encoder
-    from ugotme.export import vision_export
+    from ugotme.export.models.inception_resnet_v1 import InceptionResnetV1
+    from ugotme.export.graphs.vision import export_face_encoder
+    from ugotme.export.graphs import vision as vision_export
 
     torch.manual_seed(0)
     model = InceptionResnetV1().eval()
@@ -163,7 +163,7 @@ def test_real_face_inputs_are_crops_and_deltas(face_inputs):
 
 @pytest.mark.slow
 def test_face_encoder_export_gates_and_int8(face_bundle, face_inputs):
-    from ugotme.runtime.manifest import ROLE_FACE
+    from ugotme.runtime.bundle.manifest import ROLE_FACE
     folder, spec, model = face_bundle
     sig = graph_signature(ROLE_FACE)
     assert spec.inputs == list(sig.inputs) and spec.outputs == list(sig.outputs)
@@ -191,7 +191,7 @@ def test_face_encoder_export_gates_and_int8(face_bundle, face_inputs):
 
 
 def test_relative_deviation_gate():
-    from ugotme.export.vision_export import relative_deviation_gate
+    from ugotme.export.graphs.vision import relative_deviation_gate
     e = np.eye(4, 8)  # unit rows, pairwise distance sqrt(2)
     g = relative_deviation_gate("x", e + 0.01, e, 0.1, "unit")
     assert g.passed and g.value == pytest.approx(0.01 * np.sqrt(8) / np.sqrt(2))
@@ -203,9 +203,9 @@ def test_relative_deviation_gate():
 
 
 def test_keep_or_reject_deletes_a_failing_int8_file(tmp_path):
-    from ugotme.export.onnx_io import graph_file, max_abs_gate
-    from ugotme.export.vision_export import _keep_or_reject
-    from ugotme.runtime.manifest import GraphSpec
+    from ugotme.export.graphs.onnx_io import graph_file, max_abs_gate
+    from ugotme.export.graphs.vision import _keep_or_reject
+    from ugotme.runtime.bundle.manifest import GraphSpec
     (tmp_path / "g.onnx").write_bytes(b"fp32")
     spec = GraphSpec(inputs=[], outputs=[], files={"fp32": graph_file(tmp_path, "g.onnx", "fp32")},
                      trained=True, weights_source="test")

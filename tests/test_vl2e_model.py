@@ -22,8 +22,8 @@ import torch.nn.functional as F  # noqa: E402
 from torch import nn  # noqa: E402
 
 from reference_checkpoint import REFERENCE_TSV, SMALL_ROBERTA, randomize_, read_reference_tsv  # noqa: E402
-from ugotme.export.vl2e import VL2E, VL2EConfig, VL2EFusion  # noqa: E402
-from ugotme.export.vl2e_layers import (CrossModalTransformer, SinusoidalPositions,  # noqa: E402
+from ugotme.export.models.vl2e import VL2E, VL2EConfig, VL2EFusion  # noqa: E402
+from ugotme.export.models.vl2e_layers import (CrossModalTransformer, SinusoidalPositions,  # noqa: E402
                                        VisionTransformer, _CrossAttention, vision_additive_mask)
 
 
@@ -297,8 +297,8 @@ def _fusion_feeds(b, t, f, real_t, real_f, seed=0):
 def test_fusion_exports_to_onnx_and_matches_torch(models, tmp_path: Path, variant):
     pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
-    from ugotme.export.onnx_io import export_onnx, run_onnx
-    from ugotme.runtime.manifest import graph_signature
+    from ugotme.export.graphs.onnx_io import export_onnx, run_onnx
+    from ugotme.runtime.bundle.manifest import graph_signature
 
     fusion = VL2EFusion(models[variant]).eval()
     if variant == "reference":  # exact mode: the fixed shapes of the reference
@@ -322,7 +322,7 @@ def test_fusion_exports_to_onnx_and_matches_torch(models, tmp_path: Path, varian
 # --- with the real face encoder --------------------------------------------------------------
 
 def test_real_face_encoder_layout_and_forward():
-    pytest.importorskip("ugotme.export.inception_resnet_v1")
+    pytest.importorskip("ugotme.export.models.inception_resnet_v1")
     torch.manual_seed(0)
     model = VL2E(VL2EConfig.for_text_encoder(small_text_config(), hidden=64, heads=4, ffn=128)).eval()
     if REFERENCE_TSV.is_file():

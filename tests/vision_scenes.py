@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ugotme.runtime.manifest import ROLE_ONET, ROLE_PNET, ROLE_RNET
+from ugotme.runtime.bundle.manifest import ROLE_ONET, ROLE_PNET, ROLE_RNET
 
 MTCNN_ROLES = (ROLE_PNET, ROLE_RNET, ROLE_ONET)
 SCENE_W, SCENE_H = 1280, 720
@@ -74,7 +74,7 @@ def region_centre_x(region: tuple[int, int, int, int]) -> float:
 def mtcnn_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A folder with the real MTCNN graphs (mtcnn_pnet.onnx, ...), exported once per module."""
     pytest.importorskip("torch")
-    from ugotme.export.vision_export import export_mtcnn
+    from ugotme.export.graphs.vision import export_mtcnn
 
     out = tmp_path_factory.mktemp("mtcnn")
     specs = export_mtcnn(out)
@@ -84,7 +84,7 @@ def mtcnn_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def mtcnn_sessions(folder: Path, threads: int = 2) -> tuple:
-    from ugotme.runtime.sessions import SessionOptions, make_session
+    from ugotme.runtime.bundle.sessions import SessionOptions, make_session
 
     opts = SessionOptions(intra_op_threads=threads)
     return tuple(make_session(folder / f"{role}.onnx", opts) for role in MTCNN_ROLES)

@@ -21,8 +21,8 @@ from ugotme import __version__, cli_args
 
 # Each module defines register(subparsers) -> None; its parsers set `func` (args -> int).
 _COMMAND_MODULES = (
-    "ugotme.export.cli",        # export
-    "ugotme.export.train_cli",  # train, extract-faces, eval
+    "ugotme.export.cli.export",        # export
+    "ugotme.export.cli.train",  # train, extract-faces, eval
     "ugotme.runtime.cli",       # detect, infer, check
     "ugotme.server.cli",        # serve, keys
     "ugotme.robot_client.cli",  # robot

@@ -26,7 +26,8 @@ from ugotme.robot_client.sources import SceneSource
 from ugotme.robot_client.streamer import StreamOptions
 from ugotme.runtime.errors import UGotMeError
 from ugotme.runtime.notes import NoteCode
-from ugotme.runtime.manifest import DEFAULT_WEIGHTS_KEY, DEFAULT_WEIGHTS_RELPATH, MANIFEST_NAME, Manifest, sha256_file
+from ugotme.runtime.bundle.manifest import (DEFAULT_WEIGHTS_KEY, DEFAULT_WEIGHTS_RELPATH, MANIFEST_NAME, Manifest,
+                                            sha256_file)
 from ugotme.wire import protocol as P
 from ugotme.server.answer_source import engine_answer_source
 from ugotme.server.engine_api import EngineLike, load_engine
@@ -109,7 +110,7 @@ def ensure_bundle(path: Optional[Path], out: TextIO) -> Path:
         out.write(f"Building the default bundle in {path} (once; needs the export extra) ...\n")
     out.flush()
     try:
-        from ugotme.export.bundle_writer import ExportOptions, build_bundle  # torch: only when building
+        from ugotme.export.graphs.bundle_writer import ExportOptions, build_bundle  # torch: only when building
     except ImportError as exc:
         raise RuntimeError(f"no bundle at {path} and the exporter is not installed ({exc}); "
                            "install the export extra or pass --bundle DIR") from exc

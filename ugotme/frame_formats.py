@@ -1,7 +1,7 @@
 """Frame format names and size limits: the one vocabulary of the wire protocol and the runtime.
 
 Named as ROS 2 ``sensor_msgs`` names them (``CompressedImage.format`` "jpeg", ``Image.encoding``
-"bgr8"/"rgb8"), so a bridge node maps 1:1. The runtime's frame check (``runtime/jpeg.py``
+"bgr8"/"rgb8"), so a bridge node maps 1:1. The runtime's frame check (``runtime/frames/decode.py``
 ``check_frame``) enforces the limits where frames enter; the wire only carries the names.
 """
 

@@ -29,7 +29,7 @@ from typing import Any, Optional, Sequence
 import torch
 
 from ugotme.runtime.errors import UGotMeError
-from ugotme.runtime.manifest import DEFAULT_WEIGHTS_RELPATH, sha256_file
+from ugotme.runtime.bundle.manifest import DEFAULT_WEIGHTS_RELPATH, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +89,7 @@ def pack_default_weights(checkpoint: Path, out: Path = DEFAULT_FILE,
     training options (every non-encoder module, plus the top ``train_text_layers`` text layers).
     Returns a summary (keys, parameter count, file size).
     """
-    from ugotme.export.checkpoint import load_checkpoint
+    from ugotme.export.models.checkpoint import load_checkpoint
 
     loaded = load_checkpoint(Path(checkpoint), fmt="ugotme")
     model, extra = loaded.model, dict(loaded.info.get("extra") or {})
@@ -139,8 +139,8 @@ def load_default_weights(path: Path = DEFAULT_FILE, *, variant: Optional[str] = 
     """
     from transformers import AutoModel
 
-    from ugotme.export.inception_resnet_v1 import InceptionResnetV1
-    from ugotme.export.vl2e import VL2E, VL2EConfig
+    from ugotme.export.models.inception_resnet_v1 import InceptionResnetV1
+    from ugotme.export.models.vl2e import VL2E, VL2EConfig
 
     data = read_partial(path)
     try:

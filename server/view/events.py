@@ -14,8 +14,8 @@ import numpy as np
 
 from ugotme.frame_formats import FORMAT_JPEG, FORMAT_RGB8
 from ugotme.runtime.errors import FrameDecodeError
-from ugotme.runtime.jpeg import decode_frame
-from ugotme.runtime.vision_events import FrameVision
+from ugotme.runtime.frames.decode import decode_frame
+from ugotme.runtime.vision.events import FrameVision
 
 from ..observers import DialogueReset, FrameReceived, TurnAnswered
 from .clients import ClientCounts

@@ -9,7 +9,7 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import Optional, Union
 
-from ugotme.runtime.vision_events import FrameVision
+from ugotme.runtime.vision.events import FrameVision
 
 from ..observers import DialogueReset, FrameReceived, TurnAnswered
 

@@ -16,7 +16,7 @@ from collections import deque
 from typing import Any, Callable, Optional
 from urllib.parse import quote
 
-from ugotme.runtime.vision_events import FrameVision
+from ugotme.runtime.vision.events import FrameVision
 
 from ..observers import DialogueReset, FrameReceived, TurnAnswered
 from .access import ViewOptions

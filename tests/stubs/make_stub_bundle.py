@@ -30,11 +30,10 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, processors
 
-from ugotme.runtime.manifest import (GRAPH_ROLES, LABELS, ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET,
-                                     ROLE_RNET, ROLE_TEXT, DetectorConfig, FacePreprocess, FusionConfig,
-                                     GraphFile, GraphSpec, Manifest, TensorSpec, graph_signature,
-                                     sha256_file)
-from ugotme.runtime.text import infer_text_config
+from ugotme.runtime.bundle.manifest import (GRAPH_ROLES, LABELS, ROLE_FACE, ROLE_FUSION, ROLE_ONET, ROLE_PNET,
+                                            ROLE_RNET, ROLE_TEXT, DetectorConfig, FacePreprocess, FusionConfig,
+                                            GraphFile, GraphSpec, Manifest, TensorSpec, graph_signature, sha256_file)
+from ugotme.runtime.text.prompt import infer_text_config
 
 OPSET = 17
 TEXT_HIDDEN = 16

@@ -1,0 +1,1 @@
+"""Workstation subcommands: `ugotme export`, and train/eval/extract-faces/calibrate/pack-default."""

@@ -1,0 +1,1 @@
+"""Graph export: PyTorch -> ONNX with the manifest's signatures, int8 recipes, parity gates, the bundle writer."""

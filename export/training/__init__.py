@@ -1,0 +1,1 @@
+"""Training and evaluation: MELD reading, the training loop and its state, metrics, evaluation, calibration."""

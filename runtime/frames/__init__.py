@@ -1,0 +1,1 @@
+"""Frames in: the bounded ring of raw frames, their decoding and the per-slot store of what vision found."""

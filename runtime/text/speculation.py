@@ -1,0 +1,255 @@
+"""Speculative turns: the newest interim transcript's prompt encoded while the person still speaks.
+
+Streaming ASR hands over partial transcripts (``Engine.on_partial``). ``TextSpeculator`` keeps the
+newest one (a newer partial supersedes one not yet started and cancels the run for an older one:
+only the newest can still become the final text) and encodes its prompt, with the
+dialogue context as it is then, on its own thread with a one-thread text-encoder session, so the
+vision worker keeps the other core. At most one run is in flight. When the turn arrives the Engine
+``claim``s the encoding of the turn's exact prompt: it is reused only when the token ids and mask
+are identical (a changed context or text simply misses); a run in flight for another prompt is
+cancelled (``RunOptions.terminate``), so a wrong partial costs nothing but CPU. When the turn's
+faces do not reach the fusion, the text-only fusion is run speculatively too and its
+probabilities reused. Identical inputs give identical states, so a hit answers as the cold path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+import onnxruntime as ort
+
+from ugotme.runtime.turn.fusion import Fusion
+from ugotme.runtime.text.prompt import Turn
+from ugotme.runtime.text.encoder import TextEncoder
+from ugotme.runtime.turn.models import Prompt, TextStates, TurnPath
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TextSpeculator", "PartialCounters", "Speculated", "SpeculationSessions"]
+
+
+@dataclass
+class PartialCounters:
+    """Counts of interim transcripts (owned by the TextSpeculator)."""
+
+    partials_received: int = 0
+    partials_encoded: int = 0  # speculative text-encoder runs completed
+    partials_hit: int = 0  # human turns whose prompt equalled an encoded partial's
+    partials_missed: int = 0  # human turns with partials but none encoded for their final prompt
+    partials_superseded: int = 0  # replaced by a newer one (waiting, or its run cancelled), or overtaken by the turn
+    partials_cancelled: int = 0  # runs in flight stopped at turn end because the turn's prompt differed
+
+
+@dataclass(frozen=True)
+class SpeculationSessions:
+    """The speculator's sessions: its own one-thread text encoder, and the fusion for the text-only
+    answer (the turn path's own session: a text-only fusion run is a few ms, a second session
+    tens of MB; None: the faces reach the fusion, so the fusion waits for the turn's faces)."""
+
+    text: TextEncoder
+    fusion: Optional[Fusion]
+
+
+@dataclass(frozen=True)
+class Speculated:
+    """A finished speculative encoding: ``key`` of its prompt, the states, and the text-only
+    probabilities (None when the faces reach the fusion)."""
+
+    key: bytes
+    states: TextStates
+    probabilities: Optional[np.ndarray]
+
+
+class TextSpeculator:
+    """The speculation thread (``start()``), its sessions (made on the first partial) and its counters."""
+
+    def __init__(self, turns: TurnPath, sessions: Callable[[], SpeculationSessions], face_dim: int) -> None:
+        self._turns = turns
+        self._make_sessions = sessions
+        self._sessions: Optional[SpeculationSessions] = None
+        self._no_faces = np.zeros((0, face_dim), np.float32)
+        self._cond = threading.Condition()
+        self._pending: Optional[Turn] = None  # the newest partial not yet started
+        self._running: Optional[bytes] = None  # key of the run in flight
+        self._running_turn: Optional[Turn] = None  # ... and its partial
+        self._run_options: Optional[ort.RunOptions] = None
+        self._run_started = 0.0  # perf_counter() when the run in flight started
+        self._run_ms: Optional[float] = None  # running mean of finished speculative runs
+        self._cold_ms: Optional[float] = None  # running mean of the turn path's own runs (note_cold)
+        self._done: Optional[Speculated] = None  # the last finished encoding
+        self._busy = False  # the thread holds a partial (making sessions, tokenising, encoding)
+        self._turn_active = False  # a turn holds the cores: no new run starts
+        self._since_turn = 0  # partials received since the last human turn
+        self._counters = PartialCounters()
+        self._stop = False
+        self._thread: Optional[threading.Thread] = None
+
+    # --- any thread --------------------------------------------------------------------------
+    def submit(self, turn: Turn) -> None:
+        """Take a partial transcript (already admitted); never waits for inference. It supersedes
+        the one waiting and cancels the run in flight for an older one (only the newest can still
+        become the final text), unless it repeats that run's text."""
+        with self._cond:
+            c = self._counters
+            c.partials_received += 1
+            self._since_turn += 1
+            if self._running_turn == turn and self._pending is None:
+                return  # the same hypothesis again: its run goes on
+            if self._pending is not None:
+                c.partials_superseded += 1
+            elif self._run_options is not None and not self._run_options.terminate:
+                self._run_options.terminate = True
+                c.partials_superseded += 1
+            self._pending = turn
+            self._cond.notify_all()
+
+    def start(self) -> None:
+        """Start the speculation thread (it sleeps until the first partial; sessions are made then)."""
+        self._thread = threading.Thread(target=self._loop, name="ugotme-speculate", daemon=True)
+        self._thread.start()
+
+    def counters(self) -> PartialCounters:
+        with self._cond:
+            return dataclasses.replace(self._counters)
+
+    def wait_idle(self, timeout: float = 10.0) -> bool:
+        """Block until no partial is pending or being encoded (tests, offline runs)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._pending is not None or self._busy:
+                left = deadline - time.monotonic()
+                if left <= 0 or self._stop:
+                    return False
+                self._cond.wait(min(left, 0.05))
+        return True
+
+    def stop(self, timeout: float = 5.0) -> None:
+        with self._cond:
+            self._stop = True
+            if self._run_options is not None:
+                self._run_options.terminate = True
+            self._cond.notify_all()
+            thread = self._thread
+        if thread is not None:
+            thread.join(timeout)
+
+    # --- the turn thread ---------------------------------------------------------------------
+    def claim(self, prompt: Prompt) -> tuple[Optional[Speculated], float]:
+        """(Turn end.) The speculative encoding of exactly ``prompt`` (waiting for it when it is
+        the run in flight and should end sooner than a run on both cores) or None; another run in
+        flight is cancelled and waited for, so the turn gets the cores. No run starts until
+        ``release``. Returns it and the ms waited."""
+        t0 = time.perf_counter()
+        with self._cond:
+            self._turn_active = True
+            had = self._since_turn > 0
+            self._since_turn = 0
+            if self._pending is not None:  # arrived too late to be encoded before the turn
+                self._pending = None
+                self._counters.partials_superseded += 1
+            if self._running is not None and self._run_options is not None and (
+                    self._running != prompt.key or not self._worth_waiting()):
+                self._run_options.terminate = True
+            while self._running is not None:
+                self._cond.wait(0.05)
+            done = self._done if self._done is not None and self._done.key == prompt.key else None
+            if done is not None:
+                self._counters.partials_hit += 1
+            elif had:
+                self._counters.partials_missed += 1
+        return done, (time.perf_counter() - t0) * 1e3
+
+    def _worth_waiting(self) -> bool:
+        """(Lock held.) Whether the run in flight for the turn's prompt should end sooner than the
+        turn path's own run would take (both cores): else it is cancelled and the turn goes cold.
+        Without both figures yet: wait."""
+        if self._run_ms is None or self._cold_ms is None:
+            return True
+        left = self._run_ms - (time.perf_counter() - self._run_started) * 1e3
+        return left <= self._cold_ms
+
+    def note_cold(self, encode_ms: float) -> None:
+        """(Turn end.) The turn path encoded the prompt itself in ``encode_ms``."""
+        with self._cond:
+            self._cold_ms = _mean(self._cold_ms, encode_ms)
+
+    def release(self) -> None:
+        """(Turn end.) The turn is answered: speculation may run again."""
+        with self._cond:
+            self._turn_active = False
+            self._cond.notify_all()
+
+    # --- the speculation thread --------------------------------------------------------------
+    def _next(self) -> Optional[Turn]:
+        with self._cond:
+            while not self._stop and (self._pending is None or self._turn_active):
+                self._cond.wait()
+            if self._stop:
+                return None
+            turn, self._pending = self._pending, None
+            self._busy = True
+            return turn
+
+    def _loop(self) -> None:
+        while True:
+            turn = self._next()
+            if turn is None:
+                return
+            try:
+                if self._sessions is None:
+                    t = time.perf_counter()
+                    self._sessions = self._make_sessions()
+                    log.info("speculation sessions ready in %.0f ms", (time.perf_counter() - t) * 1e3)
+                self._run(turn, self._sessions)
+            except Exception:
+                log.exception("speculative encoding failed")
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def _run(self, turn: Turn, sessions: SpeculationSessions) -> None:
+        prompt = self._turns.prompt(turn, self._turns.context.turns)  # the context as it is now
+        options = ort.RunOptions()
+        with self._cond:
+            if self._turn_active or self._stop:  # the turn overtook it: its own prompt is encoded
+                self._counters.partials_superseded += 1
+                return
+            if self._done is not None and self._done.key == prompt.key:
+                return  # the same prompt again (a repeated partial)
+            self._running, self._running_turn, self._run_options = prompt.key, turn, options
+            self._run_started = time.perf_counter()
+        done: Optional[Speculated] = None
+        try:
+            states = self._turns.encode(prompt, sessions.text, options)
+            probs = (self._turns.fuse(states, self._no_faces, sessions.fusion)
+                     if sessions.fusion is not None and not options.terminate else None)
+            done = Speculated(prompt.key, states, probs)
+        except Exception as exc:  # onnxruntime raises its own types when terminated
+            if not options.terminate:
+                raise
+            log.debug("speculative run cancelled: %s", exc)
+        finally:
+            with self._cond:
+                if options.terminate:  # told to stop (under this lock) but it ended first: dropped,
+                    done = None  # as counted (superseded by a newer partial, or cancelled)
+                superseded = self._pending is not None  # a newer partial cancelled it (counted then)
+                self._running = self._running_turn = self._run_options = None
+                if done is not None:
+                    self._done = done
+                    self._counters.partials_encoded += 1
+                    self._run_ms = _mean(self._run_ms, done.states.encode_ms)
+                elif options.terminate and not superseded:
+                    self._counters.partials_cancelled += 1
+                self._cond.notify_all()
+
+
+def _mean(mean: Optional[float], value: float, weight: float = 0.2) -> float:
+    """An exponential running mean (the first value starts it)."""
+    return value if mean is None else (1.0 - weight) * mean + weight * value

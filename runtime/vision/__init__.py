@@ -1,0 +1,1 @@
+"""Vision: MTCNN detection, the speaker track, face crops and encoding, face speculation and a turn's faces."""
