@@ -10,8 +10,9 @@ InceptionResnetV1 on the real frames, the RoBERTa/MiniLM text encoder, the fusio
 
 The torch model is rebuilt as the exporter built the bundle (``export.bundle_writer``'s default
 and paper-size sources: real MiniLM / seeded RoBERTa-large-shaped text encoder, seeded fusion),
-and the face encoder's weights are copied from the bundle's own fp32 graph (the exporter draws
-its random InceptionResnetV1 before seeding, so it cannot be redrawn); :meth:`TorchBaseline.parity`
+and the face encoder's weights are copied from the bundle's own fp32 graph (the exporter
+re-estimates a random InceptionResnetV1's BatchNorm statistics on real faces, which rebuilding the
+source does not repeat); :meth:`TorchBaseline.parity`
 then checks text states, face embeddings and fusion logits against the bundle's fp32 ONNX graphs,
 so the report shows that both sides run the same weights. Bundles from a user checkpoint are not
 rebuilt here (``BaselineUnavailable``).
@@ -182,8 +183,8 @@ class TorchBaseline:
             except UGotMeError as exc:
                 raise BaselineUnavailable(f"the {source} torch model could not be rebuilt: {exc}") from exc
             log.info("baseline: rebuilt the %s torch model in %.1f s", source, time.perf_counter() - t0)
-        # The exporter's random face-encoder init is not reproducible across processes (it is drawn
-        # before seeding), so take the bundle's own face-encoder weights from its fp32 graph.
+        # A random face encoder's BatchNorm statistics are re-estimated on real faces at export, which
+        # rebuilding the source does not repeat, so take the bundle's own weights from its fp32 graph.
         face_file = Path(bundle_dir) / manifest.graphs["face_encoder"].files["fp32"].file
         load_face_encoder_from_onnx(src.model.vision_encoder, face_file)
         return cls(src.model, manifest, label)

@@ -159,7 +159,6 @@ def _run_cli(args: argparse.Namespace) -> int:
 def run_bench(opts: BenchOptions) -> dict[str, Any]:
     """Measure every bundle; returns {"rows", "meta", "table", "targets", "targets_text"} and writes
     the JSON/PNG files the options name."""
-    import dataclasses
 
     from ugotme.runtime.engine import EngineOptions
     from ugotme.runtime.bundle.manifest import Manifest
@@ -194,7 +193,7 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
                     "ort_allow_spinning": False, "torch_threads": opts.threads,
                     "server": "EngineOptions defaults: turn_threads 2, vision_threads 1, spinning off"},
         "server_engine_options": {k: (str(v) if isinstance(v, Path) else v)
-                                  for k, v in dataclasses.asdict(EngineOptions()).items()},
+                                  for k, v in EngineOptions().to_flat().items()},
         "stream": {"fps": stream_opts.fps, "size": f"{stream_opts.width}x{stream_opts.height}",
                    "turn_seconds": stream_opts.turn_seconds, "turns": stream_opts.turns,
                    "precision": stream_opts.precision, "use_faces": stream_opts.use_faces,

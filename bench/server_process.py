@@ -40,7 +40,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from ugotme.runtime.engine import Engine, EngineOptions
     from ugotme.server.server import Server, ServerOptions
 
-    engine = Engine.from_bundle(args.bundle, EngineOptions(precision=args.precision,
+    engine = Engine.from_bundle(args.bundle, EngineOptions.of(precision=args.precision,
                                                            turn_threads=args.turn_threads,
                                                            vision_threads=args.vision_threads,
                                                            use_faces=args.use_faces))

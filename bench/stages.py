@@ -31,7 +31,7 @@ from ugotme.runtime.bundle.sessions import SessionOptions, make_session
 from ugotme.runtime.text.prompt import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch
 from ugotme.runtime.text.encoder import TextEncoder
 from ugotme.runtime.frames.store import FrameStore
-from ugotme.runtime.vision.face_speculation import Speculation
+from ugotme.runtime.vision.face_speculation import FaceSpeculation
 
 from .dialogue import DialogueText, tokens_of_length
 from .frames import SIZES, jpeg_frames
@@ -194,7 +194,7 @@ class OrtStages:
 
     def vision_per_frame_rows(self, inputs: StageInputs, batch: int = 8) -> Iterator[Row]:
         """The vision worker's work per 1280x720 frame, run by the worker's own code
-        (``Speculation.process`` + ``flush`` over a frame ring) on ONE thread:
+        (``FaceSpeculation.process`` + ``flush`` over a frame ring) on ONE thread:
         decode, cascade at ``detect_max_side`` 640 (auto precision), speaker track, crop, neutral
         delta, face encoder (auto precision) in batches of ``batch``; once with every frame
         detected whole, once with the engine's focus detection (``focus_every``, ``focus_refine``). 25 FPS needs
@@ -206,12 +206,12 @@ class OrtStages:
         enc = FaceEncoder(one.session(ROLE_FACE, face_prec), m.graphs[ROLE_FACE], max_batch=batch)
         frames = inputs.jpegs["1280x720"]
         engine = EngineOptions()
-        every, refine = engine.focus_every, engine.focus_refine
+        every, refine = engine.vision.focus_every, engine.vision.focus_refine
         for focus in (0, every):
             ring = FrameRing(capacity=4 * batch)
             store = FrameStore(ring, det, FacePreprocessor(m.face), enc, TrackOptions.from_config(m.face),
                                NeutralNormaliser(m.face))
-            spec = Speculation(store, focus_every=focus, refine=refine)
+            spec = FaceSpeculation(store, focus_every=focus, refine=refine)
             state = {"i": 0}
 
             def group() -> None:

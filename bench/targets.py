@@ -1,11 +1,11 @@
 """The design's latency/memory targets, evaluated on a run's rows (REPORTED, never asserted).
 
-Targets (DESIGN.md section 4, issue 5): paper-size int8 (masked variant, real text length) turn
-end -> command p50 <= 150 ms and p95 <= 250 ms while streaming; >= 20x faster than the PyTorch
-baseline end to end; MTCNN cascade >= 1.5x faster than facenet-style eager; 25 FPS 1280x720
-sustained using at most one core; RSS growth < 20 MB over 10 minutes; issue 14: p50 <= 60 ms and
-p95 <= 100 ms when the last partial transcript matched the final text, reference-exact padding
-p50 <= 300 ms, peak RSS <= 1.2 GB (paper-size int8) / 400 MB (default).
+Targets (DESIGN.md section 4): paper-size int8 (masked variant, real text length) turn end ->
+command p50 <= 150 ms and p95 <= 250 ms while streaming; p50 <= 60 ms and p95 <= 100 ms when the
+last partial transcript matched the final text; reference-exact padding p50 <= 300 ms; >= 20x
+faster than the PyTorch baseline end to end; MTCNN cascade >= 1.5x faster than facenet-style
+eager; 25 FPS 1280x720 sustained using at most one core; peak RSS <= 1.2 GB (paper-size int8) /
+400 MB (default); RSS growth < 20 MB over 10 minutes.
 """
 
 from __future__ import annotations

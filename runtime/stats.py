@@ -10,7 +10,7 @@ from ugotme.runtime.frames.store import VisionCounters
 from ugotme.runtime.frames.ring import FrameRing
 from ugotme.runtime.vision.face_speculation import SpeculationCounters
 from ugotme.runtime.text.speculation import PartialCounters
-from ugotme.runtime.turn.hints import HintBoard
+from ugotme.runtime.turn.dialogue import DialogueCounters
 
 __all__ = ["EngineStats", "TurnCounters"]
 
@@ -45,15 +45,12 @@ class TurnTally:
 
 
 @dataclass
-class EngineStats(VisionCounters, SpeculationCounters, TurnCounters, PartialCounters):
+class EngineStats(VisionCounters, SpeculationCounters, TurnCounters, PartialCounters, DialogueCounters):
     """Counters since start-up (a snapshot merged from each stage's own)."""
 
     frames_received: int = 0
     frames_refused: int = 0  # push_frame raised FrameDecodeError (oversized, bad raw size, format)
     out_of_order_frames: int = 0
-    utterance_hints: int = 0  # begin_utterance calls
-    hints_used: int = 0  # human turns whose start matched the latest hint
-    follow_on_turns: int = 0  # human turns whose start matched the previous turn's end
     worker_running: bool = False
     frames_parked: int = 0  # frames the vision worker parked mid-way (at a checkpoint) for a turn
     untrained_components: list[str] = field(default_factory=list)
@@ -62,14 +59,13 @@ class EngineStats(VisionCounters, SpeculationCounters, TurnCounters, PartialCoun
 
     @classmethod
     def merge(cls, ring: FrameRing, vision: VisionCounters, speculation: SpeculationCounters,
-              turns: TurnCounters, hints: HintBoard, worker_running: bool, untrained: list[str],
+              turns: TurnCounters, dialogue: DialogueCounters, worker_running: bool, untrained: list[str],
               partials: PartialCounters = PartialCounters(), frames_parked: int = 0,
               graph_precision: Optional[dict[str, str]] = None,
               int8_fallbacks: Sequence[str] = ()) -> "EngineStats":
         return cls(**asdict(vision), **asdict(speculation), **asdict(turns), **asdict(partials),
                    frames_parked=frames_parked,
                    frames_received=ring.received, frames_refused=ring.refused,
-                   out_of_order_frames=ring.out_of_order, utterance_hints=hints.posted, hints_used=hints.used,
-                   follow_on_turns=hints.follow_ons, worker_running=worker_running,
+                   out_of_order_frames=ring.out_of_order, **asdict(dialogue), worker_running=worker_running,
                    untrained_components=list(untrained), graph_precision=dict(graph_precision or {}),
                    int8_fallbacks=list(int8_fallbacks))

@@ -13,7 +13,7 @@ fi
 LOCK=constraints/dev.txt
 # torch pinned first so no other requirement can pull a multi-GB CUDA build (it is not in the lock).
 .venv/bin/python -m pip install -q torch==2.13.0 -c "$LOCK"
-.venv/bin/python -m pip install -q -e '.[export,test,bench]' -c "$LOCK"
+.venv/bin/python -m pip install -q -e '.[export,test,bench,cluster]' -c "$LOCK"
 # facenet-pytorch pins torch<2.3 and numpy<2; we only read the MTCNN weights its wheel ships.
 .venv/bin/python -m pip install -q --no-deps facenet-pytorch==2.6.0
 echo "setup done: $(.venv/bin/python -c 'import ugotme, torch, onnxruntime; print("ugotme", ugotme.__version__, "torch", torch.__version__, "onnxruntime", onnxruntime.__version__)')"

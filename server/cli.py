@@ -21,7 +21,7 @@ from ugotme.runtime.frames.decode import DEFAULT_MAX_PIXELS, MAX_SIDE
 from ugotme.runtime.frames.ring import DEFAULT_MAX_FRAME_BYTES
 from ugotme.wire import protocol as P
 
-from . import record_cli
+from . import label_cli, record_cli
 from .compat import CLOCKS
 from .recorder import DEFAULT_MAX_GB, RecordOptions
 from .recording_format import FRAME_MODES
@@ -49,6 +49,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     _register_serve(sub)
     _register_keys(sub)
     record_cli.register(sub)
+    label_cli.register(sub)
 
 
 def _register_serve(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -177,7 +178,7 @@ def _serve(args: argparse.Namespace) -> int:
     from ugotme.runtime.engine import Engine, EngineOptions
 
     try:
-        engine = Engine.from_bundle(opts.bundle, EngineOptions(precision=opts.precision,
+        engine = Engine.from_bundle(opts.bundle, EngineOptions.of(precision=opts.precision,
                                                                max_frame_bytes=opts.max_frame_bytes,
                                                                max_frame_pixels=opts.max_frame_pixels))
     except UGotMeError as exc:
@@ -187,9 +188,12 @@ def _serve(args: argparse.Namespace) -> int:
     observers: list[Any] = []
     record_root_existed = opts.record is not None and Path(opts.record.root).exists()
     try:
+        desk = None
         if opts.record is not None:
-            observers.append(_recorder(opts, engine))
-        view = OperatorView(opts.view).start() if opts.view is not None else None
+            recorder = _recorder(opts, engine)
+            observers.append(recorder)
+            desk = _label_desk(recorder, engine)
+        view = OperatorView(opts.view, desk).start() if opts.view is not None else None
         if view is not None:
             observers.append(view)
         server = Server(engine, opts.server, observers=observers)
@@ -252,6 +256,13 @@ def _recorder(opts: ServeOptions, engine: Any) -> Any:
     if opts.record is None:
         raise ValueError("no --record folder")
     return recorder_for(engine, opts.bundle, opts.record, opts.server)
+
+
+def _label_desk(recorder: Any, engine: Any) -> Any:
+    """The live view's labels go beside the recording, in each turn's own session folder."""
+    from .view.labelling import RecorderDesk, default_annotator
+
+    return RecorderDesk(recorder, default_annotator(), tuple(engine.manifest.labels))
 
 
 def _register_keys(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:

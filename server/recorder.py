@@ -97,6 +97,7 @@ class SessionRecorder:
         self._counts = {"turns_written": 0, "frames_written": 0, "frames_not_kept": 0, "queue_dropped": 0,
                         "bytes_written": 0, "write_errors": 0}
         self.frames_capped = False
+        self._turn_sessions: dict[int, Path] = {}  # turn id -> its session folder, guarded by _cond
         self._thread = threading.Thread(target=self._loop, name="ugotme-recorder", daemon=True)
         self._thread.start()
         log.info("recording sessions under %s (frames: %s, at most %.2f GB)", self.root, options.frames,
@@ -139,6 +140,17 @@ class SessionRecorder:
         self._thread.join(timeout)
         if self._thread.is_alive():
             log.warning("recorder did not finish within %.0f s; the session's last events are lost", timeout)
+
+    def session_of(self, turn_id: int) -> Optional[Path]:
+        """The session folder the turn ``turn_id`` was written to (None: not written, or not this run),
+        so the live view can label it."""
+        with self._cond:
+            return self._turn_sessions.get(turn_id)
+
+    def session_paths(self) -> list[Path]:
+        """The session folders this run has written turns to, oldest first."""
+        with self._cond:
+            return list(dict.fromkeys(self._turn_sessions.values()))
 
     def stats(self) -> dict[str, Any]:
         """The recorder's counters (the ``recording`` field of the server's stats)."""
@@ -245,6 +257,8 @@ class SessionRecorder:
         writer = self._session()
         self._counts["bytes_written"] += writer.add_turn(turn_record(turn, self._bundle))
         self._counts["turns_written"] += 1
+        with self._cond:
+            self._turn_sessions[result.turn_id] = writer.path
 
 
 def turn_record(turn: TurnAnswered, bundle: dict[str, str]) -> dict[str, Any]:
@@ -257,9 +271,11 @@ def turn_record(turn: TurnAnswered, bundle: dict[str, str]) -> dict[str, Any]:
 
 
 def engine_options_record(options: object) -> dict[str, Any]:
-    """An options dataclass as JSON-ready values (paths as strings), for session.json."""
+    """An options dataclass (or a dict of flat options) as JSON-ready values (paths as strings), for
+    session.json."""
     out: dict[str, Any] = {}
-    for k, v in dataclasses.asdict(options).items():  # type: ignore[call-overload]
+    items = options if isinstance(options, dict) else dataclasses.asdict(options)  # type: ignore[call-overload]
+    for k, v in items.items():
         out[k] = str(v) if isinstance(v, Path) else v
     return out
 
@@ -271,5 +287,5 @@ def recorder_for(engine: Any, bundle_dir: Path, options: RecordOptions, server_o
     m = engine.manifest
     meta = {"server": f"ugotme {__version__}", "bundle_dir": str(bundle_dir),
             "server_options": engine_options_record(server_options),
-            "engine_options": engine_options_record(engine.options)}
+            "engine_options": engine_options_record(engine.options.to_flat())}
     return SessionRecorder(options, meta, bundle_identity(bundle_dir, m.bundle_name, m.bundle_version))

@@ -7,7 +7,8 @@ A session folder holds ``session.json`` (written at the start, replaced atomical
 kept, ``frames.bin`` (the frame payloads exactly as received, back to back) with ``frames.idx``
 (one JSON line per frame: seq, stamp, fmt, width, height, offset, length, received_at), and
 ``hints.jsonl`` (the robot's utterance-start hints: start, person_id, received_at), so a replay can
-feed the engine what the live one got, in the same order.
+feed the engine what the live one got, in the same order. ``labels.jsonl`` holds the annotators'
+labels of its human turns (appended by ``ugotme review`` and ``ugotme label``; server/labels.py).
 """
 
 from __future__ import annotations
@@ -20,8 +21,8 @@ from typing import Any, BinaryIO
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FORMAT_VERSION", "SESSION_FILE", "TURNS_FILE", "FRAMES_FILE", "INDEX_FILE", "HINTS_FILE", "FRAME_MODES",
-           "private_dir", "open_append", "write_private", "read_jsonl", "is_session"]
+__all__ = ["FORMAT_VERSION", "SESSION_FILE", "TURNS_FILE", "FRAMES_FILE", "INDEX_FILE", "HINTS_FILE",
+           "LABELS_FILE", "FRAME_MODES", "private_dir", "open_append", "write_private", "read_jsonl", "is_session"]
 
 FORMAT_VERSION = 1
 SESSION_FILE = "session.json"
@@ -29,6 +30,7 @@ TURNS_FILE = "turns.jsonl"
 FRAMES_FILE = "frames.bin"
 INDEX_FILE = "frames.idx"
 HINTS_FILE = "hints.jsonl"
+LABELS_FILE = "labels.jsonl"
 FRAME_MODES = ("all", "turns", "none")  # serve --record-frames
 DIR_MODE = 0o700
 FILE_MODE = 0o600

@@ -19,11 +19,10 @@ compared by the emotion they express (the exact variant is reported beside it).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Optional
+from typing import Any, Callable, Iterator, Optional
 
 import numpy as np
 
@@ -36,8 +35,8 @@ log = logging.getLogger(__name__)
 VISION_MODES = ("live", "exact")
 BOUND_NOTES = ("tail_frames_skipped", "tail_faces_limited")  # the live turn's real-time bounds
 
-__all__ = ["ReplayOptions", "TurnDiff", "ReplaySummary", "SessionReplay", "replay_sessions",
-           "replay_engine_options", "session_items"]
+__all__ = ["ReplayOptions", "TurnDiff", "ReplaySummary", "SessionReplay", "replay_sessions", "replay_session",
+           "replay_engine_options", "session_items", "summarise", "open_engine", "EngineFactory"]
 
 
 @dataclass(frozen=True)
@@ -90,6 +89,8 @@ class TurnDiff:
 
 @dataclass
 class SessionReplay:
+    """One session replayed through one bundle: every turn against its recorded answer."""
+
     path: str
     turns: list[TurnDiff] = field(default_factory=list)
     torn: int = 0
@@ -115,7 +116,7 @@ def replay_engine_options(meta: dict[str, Any], vision: str, precision: Optional
     """The recorded EngineOptions; ``exact``: with the worker and striding off (the module docstring)."""
     from ugotme.runtime.options import EngineOptions
 
-    known = {f.name for f in dataclasses.fields(EngineOptions)}
+    known = EngineOptions.flat_names()
     recorded = {k: v for k, v in (meta.get("engine_options") or {}).items() if k in known}
     if recorded.get("policy_table") is not None:
         recorded["policy_table"] = Path(recorded["policy_table"])
@@ -124,7 +125,7 @@ def replay_engine_options(meta: dict[str, Any], vision: str, precision: Optional
         recorded.update(worker=False, vision_stride="off")
     if precision is not None:
         recorded["precision"] = precision
-    return EngineOptions(**recorded)
+    return EngineOptions.of(**recorded)
 
 
 def session_items(session: RecordedSession) -> Iterator[FeedItem]:
@@ -191,24 +192,37 @@ def compare(recorded: dict[str, Any], outcome: TurnOutcome, table: dict[str, tup
     return diff
 
 
-def replay_sessions(opts: ReplayOptions) -> tuple[list[SessionReplay], ReplaySummary]:
-    """Replay every session of ``opts.recording`` (RecordingError when there is none)."""
+EngineFactory = Callable[[Path, Any], Any]  # (bundle folder, EngineOptions) -> an open Engine
+
+
+def open_engine(bundle: Path, options: Any) -> Any:
+    """A fresh Engine on a freshly opened bundle (the default ``EngineFactory``)."""
     from ugotme.runtime.engine import Engine
+
+    return Engine.from_bundle(bundle, options)
+
+
+def replay_session(session: RecordedSession, bundle: Path, vision: str = "live", precision: Optional[str] = None,
+                   verify_hashes: bool = True, engine_for: EngineFactory = open_engine) -> SessionReplay:
+    """One recorded session through ``bundle``: a fresh engine with the recorded options, every turn
+    compared with its recorded answer (UGotMeError when the bundle refuses the options)."""
     from ugotme.runtime.turn.policy import DEFAULT_EXPRESSIONS, load_table
 
-    out: list[SessionReplay] = []
-    for path in session_dirs(opts.recording):
-        session = read_session(path)
-        replay = SessionReplay(str(path), torn=session.torn)
-        by_turn: list[TurnDiff] = replay.turns
-        engine_opts = replay_engine_options(session.meta, opts.vision, opts.precision, opts.verify_hashes)
-        table = load_table(engine_opts.policy_table) if engine_opts.policy_table else DEFAULT_EXPRESSIONS
-        with Engine.from_bundle(opts.bundle, engine_opts) as engine:
-            def keep(outcome: TurnOutcome, table: dict[str, tuple[str, ...]] = table) -> None:
-                by_turn.append(compare(outcome.turn.tag, outcome, table))
+    replay = SessionReplay(str(session.path), torn=session.torn)
+    engine_opts = replay_engine_options(session.meta, vision, precision, verify_hashes)
+    table = load_table(engine_opts.turn.policy_table) if engine_opts.turn.policy_table else DEFAULT_EXPRESSIONS
+    with engine_for(Path(bundle), engine_opts) as engine:
+        def keep(outcome: TurnOutcome) -> None:
+            replay.turns.append(compare(outcome.turn.tag, outcome, table))
 
-            feed(engine, session_items(session), keep, pace=opts.vision == "live")
-        out.append(replay)
+        feed(engine, session_items(session), keep, pace=vision == "live")
+    return replay
+
+
+def replay_sessions(opts: ReplayOptions) -> tuple[list[SessionReplay], ReplaySummary]:
+    """Replay every session of ``opts.recording`` (RecordingError when there is none)."""
+    out = [replay_session(read_session(path), opts.bundle, opts.vision, opts.precision, opts.verify_hashes)
+           for path in session_dirs(opts.recording)]
     return out, summarise(out)
 
 

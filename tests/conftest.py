@@ -31,3 +31,18 @@ def default_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     meld = MELD_DIR.resolve() if (MELD_DIR / "dev_sent_emo.csv").is_file() else None
     build_bundle(ExportOptions(out=out, default=True, int8=True, meld_dir=meld))
     return out
+
+
+@pytest.fixture(scope="session")
+def mtcnn_graphs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder with the real MTCNN graphs (mtcnn_pnet.onnx, mtcnn_rnet.onnx, mtcnn_onet.onnx, fp32,
+    facenet-pytorch weights), exported once per test session; tests copy from it, never write to it.
+    Needs torch (skips without the export extra). ``vision_scenes.mtcnn_dir`` hands it to modules."""
+    pytest.importorskip("torch")
+    from ugotme.export.graphs.vision import export_mtcnn
+
+    out = tmp_path_factory.mktemp("mtcnn")
+    specs = export_mtcnn(out)
+    for spec in specs.values():
+        assert (out / spec.files["fp32"].file).is_file()
+    return out

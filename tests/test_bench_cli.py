@@ -63,20 +63,34 @@ def face_stub(tmp_path_factory, mtcnn_dir):
     return make_stub_bundle(tmp_path_factory.mktemp("bench-stub"), mtcnn_files=files)
 
 
-@pytest.mark.slow
-def test_quick_bench_writes_json_and_plot(face_stub, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def quick_run(face_stub, tmp_path_factory):
+    """One `ugotme bench --quick` run with every part, partial turns and a recorded stream (the
+    tests below read its printed table, JSON report and PNG)."""
+    import contextlib
+    import io
+
     from ugotme.cli import main
 
-    out, png = tmp_path / "bench.json", tmp_path / "bench.png"
-    code = main(["bench", "--bundle", str(face_stub), "--quick", "--turn-seconds", "1", "--turns", "2",
-                 "--partial-match", "0.5", "--partial-lead", "0.2", "--json", str(out), "--plot", str(png)])
-    assert code == 0
-    printed = capsys.readouterr().out
+    tmp = tmp_path_factory.mktemp("bench-run")
+    out, png, printed = tmp / "bench.json", tmp / "bench.png", io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = main(["bench", "--bundle", str(face_stub), "--quick", "--turn-seconds", "1", "--turns", "2",
+                     "--partial-match", "0.5", "--partial-lead", "0.2", "--record", "turns",
+                     "--json", str(out), "--plot", str(png)])
+    return {"code": code, "printed": printed.getvalue(), "json": out, "png": png}
+
+
+@pytest.mark.slow
+def test_quick_bench_writes_json_and_plot(quick_run):
+    assert quick_run["code"] == 0
+    printed = quick_run["printed"]
     assert "| bundle | row |" in printed and "| target |" in printed
     from ugotme.runtime.bundle.cpu import this_cpu
     assert f"Measured on {this_cpu().model}" in printed and "int8 kernel" in printed  # where it ran
 
-    data = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the JSON report"))
+    data = json.loads(quick_run["json"].read_text(),
+                      parse_constant=lambda c: pytest.fail(f"{c} in the JSON report"))
     machine = data["machine"]
     assert machine["cpu_model"] and machine["logical_cores"] >= 1
     assert machine["int8_kernel"] == this_cpu().kernel.value and machine["cpu_isa_flags"] == sorted(this_cpu().flags)
@@ -84,7 +98,7 @@ def test_quick_bench_writes_json_and_plot(face_stub, tmp_path, capsys):
     assert data["quick"] is True
     (label,) = data["bundles"]
     assert data["bundles"][label]["baseline"].startswith("unavailable")  # a stub has no torch twin
-    rows = {r["name"]: r for r in data["rows"]}
+    rows = {r["name"]: r for r in data["rows"] if r["bundle"] == label}  # the unrecorded run's rows
     missing = [n for n in STAGE_ROWS + STREAM_ROWS if n not in rows]
     assert not missing, missing
     e2e = [r for n, r in rows.items() if n.startswith("turn end -> command")]
@@ -97,7 +111,7 @@ def test_quick_bench_writes_json_and_plot(face_stub, tmp_path, capsys):
     cpu = rows["streaming + turns with partials: server CPU"]
     assert "ugotme-vision" in cpu["notes"] and "ugotme-speculate" in cpu["notes"]
     for r in data["rows"]:
-        assert r["bundle"] == label
+        assert r["bundle"] in (label, f"{label} (record turns)")
         if "median" in r:
             assert r["runs"] >= 1 and len(r["samples_ms"]) == r["runs"]
             assert 0 <= r["min"] <= r["median"] <= r["p95"] <= r["p99"] <= r["max"]
@@ -105,21 +119,17 @@ def test_quick_bench_writes_json_and_plot(face_stub, tmp_path, capsys):
             assert math.isfinite(r["value"]) and r["value"] >= 0
     assert rows["server peak RSS"]["value"] > 10  # MB: a live server process was measured
     assert rows["streaming only: frames decoded per s"]["value"] > 0
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert quick_run["png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.slow
-def test_bench_stream_with_record_adds_paired_rows(face_stub, tmp_path):
-    from ugotme.cli import main
-
-    out = tmp_path / "bench.json"
-    assert main(["bench", "--bundle", str(face_stub), "--quick", "--parts", "stream", "--turn-seconds", "1",
-                 "--turns", "2", "--record", "turns", "--json", str(out)]) == 0
-    data = json.loads(out.read_text())
+def test_bench_stream_with_record_adds_paired_rows(quick_run):
+    data = json.loads(quick_run["json"].read_text())
     (label,) = data["bundles"]
     plain = {r["name"] for r in data["rows"] if r["bundle"] == label}
     recorded = {r["name"]: r for r in data["rows"] if r["bundle"] == f"{label} (record turns)"}
     assert {n for n in STREAM_ROWS} <= plain and {n for n in STREAM_ROWS} <= set(recorded)
+    assert not {n for n in STAGE_ROWS} & set(recorded)  # only the stream runs again, recorded
     written = recorded["recording: bytes written (whole run)"]
     assert written["value"] > 0 and written["extra"]["turns_written"] >= 2
     stream = data["bundles"][label]["stream_recorded"]

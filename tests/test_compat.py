@@ -208,7 +208,7 @@ def test_compat_with_the_real_engine_on_a_stub_bundle(tmp_path, robot: CompatRob
     from stubs.make_stub_bundle import make_stub_bundle
     from ugotme.runtime.engine import Engine, EngineOptions
 
-    with Engine.from_bundle(make_stub_bundle(tmp_path / "stub"), EngineOptions(seed=0)) as eng:
+    with Engine.from_bundle(make_stub_bundle(tmp_path / "stub"), EngineOptions.of(seed=0)) as eng:
         srv = start_server(eng, robot)  # type: ignore[arg-type]
         try:
             assert wait_for(lambda: robot.send_frame(jpeg) and eng.stats().frames_received >= 3)

@@ -4,7 +4,6 @@ tests skip without it) combined with the stub encoders."""
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 
 import cv2
@@ -66,7 +65,7 @@ def opts(**kw) -> EngineOptions:
     # Whole-frame detection in the worker too, so its boxes equal the no-worker path's
     # (focus detection has its own tests in test_focus_detect.py).
     kw.setdefault("focus_every", 0)
-    return EngineOptions(seed=0, **kw)
+    return EngineOptions.of(seed=0, **kw)
 
 
 def check_answer(r, text_only: bool) -> None:
@@ -97,7 +96,7 @@ def test_turn_sessions_spin_inside_a_run_only_and_vision_sessions_never(stub_bun
         return session.get_session_options().get_session_config_entry(key)
 
     for turn_spinning, want in ((True, "1"), (False, "0")):
-        bundle = open_bundle(stub_bundle, EngineOptions(turn_spinning=turn_spinning).bundle_options())
+        bundle = open_bundle(stub_bundle, EngineOptions.of(turn_spinning=turn_spinning).bundle_options())
         for role, session in bundle.sessions.items():
             turn = role in (ROLE_TEXT, ROLE_FUSION)
             assert config(session, "session.intra_op.allow_spinning") == (want if turn else "0"), role
@@ -156,7 +155,7 @@ def test_a_failed_turn_leaves_the_context_as_it_was(stub_bundle):
     with Engine.from_bundle(stub_bundle, opts()) as eng, Engine.from_bundle(stub_bundle, opts()) as fresh:
         for e in (eng, fresh):
             e.on_turn("Hello, I am Ameca.", 0.0, 1.0, from_robot=True)
-        real = eng._turns.text.encode
+        real = eng._parts.models.text.encode
         calls = []
 
         def failing_once(ids, mask):
@@ -165,7 +164,7 @@ def test_a_failed_turn_leaves_the_context_as_it_was(stub_bundle):
                 raise RuntimeError("injected text encoder failure")
             return real(ids, mask)
 
-        eng._turns.text.encode = failing_once
+        eng._parts.models.text.encode = failing_once
         with pytest.raises(RuntimeError, match="injected"):
             eng.on_turn("this turn fails", 1.0, 2.0)
         after = eng.on_turn("how are you?", 2.0, 3.0)
@@ -173,7 +172,7 @@ def test_a_failed_turn_leaves_the_context_as_it_was(stub_bundle):
         assert len(calls) == 2
         assert after.probabilities == expected.probabilities and after.emotion == expected.emotion
         check_answer(after, text_only=True)
-        assert [t.text for t in eng._turns.context.turns] == [t.text for t in fresh._turns.context.turns]
+        assert [t.text for t in eng._parts.dialogue.context()] == [t.text for t in fresh._parts.dialogue.context()]
 
 
 def test_training_prompt_refuses_a_robot_turn_it_could_not_render(stub_bundle):
@@ -341,17 +340,21 @@ def test_frames_and_turns_from_two_threads(face_bundle, face_jpegs):
         final = eng.on_turn("last", 0.0, 1.6)
         s = eng.stats()
         assert s.frames_received == 40 and s.turns == 4 and s.worker_running
-        assert s.frames_decoded + s.frames_strided + s.frames_dropped >= 40
+        assert s.frames_decoded + s.frames_strided + s.frames_overwritten >= 40
         assert final.frames_in_window == 40 and final.used_faces
         assert all(r.emotion in LABELS for r in results)
 
 
 def test_options_are_validated():
     with pytest.raises(ValueError):
-        EngineOptions(frame_selection="random")
+        EngineOptions.of(frame_selection="random")
     with pytest.raises(ValueError):
-        EngineOptions(vision_stride="sometimes")
-    assert dataclasses.replace(EngineOptions(), max_frames=5).max_frames == 5
+        EngineOptions.of(vision_stride="sometimes")
+    with pytest.raises(TypeError):  # a flat name that is no option
+        EngineOptions.of(max_frame=5)
+    opts5 = EngineOptions().replace(max_frames=5, speculate=False)
+    assert opts5.turn.max_frames == 5 and not opts5.speculation.text and opts5.vision == EngineOptions().vision
+    assert EngineOptions.of(**opts5.to_flat()) == opts5  # what session.json records loads back
 
 
 def test_exact_and_dynamic_padding(tmp_path):
@@ -430,4 +433,4 @@ def test_segment_neutral_anchor_reuses_streamed_encodings(face_bundle, face_jpeg
     assert segment.faces_encoded_tail == 0 and segment.faces_reused == 6
     assert NoteCode.SEGMENT_NEUTRAL in [n.code for n in stats["segment"][1].notes]
     with pytest.raises(ValueError):
-        EngineOptions(neutral_anchor="first")
+        EngineOptions.of(neutral_anchor="first")

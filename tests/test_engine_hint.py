@@ -141,7 +141,7 @@ def test_tail_max_faces_bounds_the_re_encoding(face_bundle, face_jpegs):
     assert s.faces_encoded_tail == 3
     assert NoteCode.TAIL_FACES_LIMITED in [n.code for n in r.notes]
     with pytest.raises(ValueError):
-        EngineOptions(tail_max_faces=0)
+        EngineOptions.of(tail_max_faces=0)
 
 
 def test_tail_max_faces_leaves_a_hinted_turn_whole(face_bundle, face_jpegs):
@@ -193,4 +193,4 @@ def test_no_tail_frames_when_the_turn_has_streamed_faces(face_bundle, face_jpegs
     assert r.used_faces and r.face_frames >= 4 and s.frames_tail == 0
     assert r.face_frames + r.frames_skipped + r.frames_failed == r.frames_in_window == 24
     with pytest.raises(ValueError):
-        EngineOptions(tail_max_frames_with_faces=-1)
+        EngineOptions.of(tail_max_frames_with_faces=-1)

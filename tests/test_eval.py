@@ -14,7 +14,7 @@ pytest.importorskip("onnx")
 from stubs.make_stub_bundle import make_stub_bundle
 from ugotme.export.training import meld
 from ugotme.export.training.evaluate import EvalOptions, evaluate_bundle
-from ugotme.export.training.metrics import f1_report
+from ugotme.metrics import f1_report
 from ugotme.runtime.bundle.manifest import LABELS
 
 MELD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "meld"

@@ -84,17 +84,24 @@ def test_int8_of_the_reestimated_encoder_is_judged_on_real_faces(default_bundle)
     assert all(g.passed for g in check.gates) and (default_bundle / spec.files["int8"].file).exists()
 
 
-@pytest.mark.slow
-def test_a_rejected_recipe_falls_through_to_the_next(tmp_path, sets, monkeypatch):
-    from ugotme.export.graphs import vision as vision_export
-    first, _, third = vision_export.FACE_INT8_RECIPES
-    monkeypatch.setattr(vision_export, "FACE_INT8_RECIPES", (first, third))
-    torch.manual_seed(0)
-    model = InceptionResnetV1().eval()
-    reestimate_batchnorm(model, sets["fit"])
-    spec = vision_export.export_face_encoder(model, tmp_path, int8=True, calib_faces=None, real_faces=None,
-                                             trained=False, weights_source="random, BN re-estimated (test)")
-    # every convolution int8 fails the gate on this encoder; the stem, repeat_1 and mixed_6a kept float passes
+def test_a_rejected_recipe_falls_through_to_the_next(default_bundle):
+    """The default bundle's export is the case: on this encoder the first recipe (every convolution
+    int8) fails the real-faces gate (docs/BENCHMARKS.md: cosine 0.9465) and the second is kept. The
+    recipes are tried in order and the first kept ends the search, so a kept second recipe means the
+    first was tried, rejected, its file dropped, and the search went on; each recipe's kept-float
+    prefixes name nodes of the exported graph (what the quantizer excludes by)."""
+    import onnx
+
+    from ugotme.export.graphs.vision import FACE_INT8_RECIPES
+    from ugotme.runtime.bundle.manifest import ROLE_FACE, Manifest
+
+    spec = Manifest.load(default_bundle).graphs[ROLE_FACE]
+    (first, _, _), (second, _, _) = FACE_INT8_RECIPES[:2]
     assert spec.int8_status == "kept", spec.int8_status
-    assert third[0] in spec.notes and first[0] not in spec.notes
+    assert second in spec.notes and first not in spec.notes, spec.notes
     assert all(g.passed for g in spec.files["int8"].gates)
+    graph = onnx.load(str(default_bundle / spec.files["fp32"].file), load_external_data=False).graph
+    names = [n.name for n in graph.node]
+    for recipe, prefixes, _ in FACE_INT8_RECIPES:
+        for prefix in prefixes:
+            assert any(name.startswith(prefix) for name in names), (recipe, prefix)

@@ -156,7 +156,7 @@ def test_focus_off_detects_every_frame_whole(face_bundle, moving_jpegs):
         stream(eng, moving_jpegs)
         assert eng.stats().frames_focused == 0
     with pytest.raises(ValueError):
-        EngineOptions(focus_every=-1)
+        EngineOptions.of(focus_every=-1)
 
 
 def test_a_follow_on_turn_reuses_the_streamed_encodings(face_bundle, moving_jpegs):

@@ -248,7 +248,7 @@ def stub_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def engine_options(worker: bool) -> EngineOptions:
     # Text alone: faces depend on timing; the dialogue context is what the fuzz is after.
-    return EngineOptions(seed=0, use_faces="never", worker=worker, warm_up=False)
+    return EngineOptions.of(seed=0, use_faces="never", worker=worker, warm_up=False)
 
 
 def recv(sock: zmq.Socket, what: object) -> list[bytes]:

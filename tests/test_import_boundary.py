@@ -1,5 +1,5 @@
 """The torch-free boundary: importing the runtime, server and robot client and running an Engine
-turn on a stub bundle loads none of torch, onnx or transformers (checked in a fresh interpreter)."""
+turn on a stub bundle loads none of torch, onnx, transformers or ray (checked in a fresh interpreter)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ pytest.importorskip("onnx")  # only to write the stub bundle, in this (parent) p
 
 from stubs.make_stub_bundle import make_stub_bundle
 
-FORBIDDEN = ("torch", "onnx", "transformers")
+FORBIDDEN = ("torch", "onnx", "transformers", "ray")
 PACKAGES = ("ugotme.runtime", "ugotme.server", "ugotme.robot_client", "ugotme.wire")
 
 CHILD = textwrap.dedent("""
@@ -32,7 +32,7 @@ CHILD = textwrap.dedent("""
             except Exception as exc:  # noqa: BLE001 - every failure is reported to the parent
                 failed[info.name] = repr(exc)
     from ugotme.runtime.engine import Engine, EngineOptions
-    with Engine.from_bundle(bundle, EngineOptions(seed=0)) as eng:
+    with Engine.from_bundle(bundle, EngineOptions.of(seed=0)) as eng:
         eng.push_frame(bytes([0] * 48), 0.0, 0, fmt="bgr8", width=4, height=4)
         eng.wait_idle()
         r = eng.on_turn("hello there", 0.0, 1.0)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ugotme.export.training.metrics import confusion_matrix, f1_report, format_table, PAPER_ORDER
+from ugotme.metrics import confusion_matrix, f1_report, format_table, PAPER_ORDER
 from ugotme.runtime.bundle.manifest import LABELS
 
 

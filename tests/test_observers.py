@@ -102,7 +102,7 @@ def test_engine_vision_listener_gets_each_processed_frame(tmp_path, mtcnn_dir) -
     face = encode(cv2.resize(img, (640, 360), interpolation=cv2.INTER_AREA))
     blank = encode(cv2.resize(canvas(), (640, 360)))
     seen: list = []
-    with Engine.from_bundle(bundle, EngineOptions(vision_stride="off", focus_every=0)) as eng:
+    with Engine.from_bundle(bundle, EngineOptions.of(vision_stride="off", focus_every=0)) as eng:
         eng.add_vision_listener(seen.append)
         eng.add_vision_listener(lambda v: 1 / 0)  # dropped after its first failure, the worker goes on
         for i, data in enumerate([face, face, blank, b"\xff\xd8\xff broken"]):

@@ -38,7 +38,7 @@ def scene_jpegs() -> list[bytes]:
 
 def _dialogue(bundle, partials: list[list[str]], finals: list[str], frames: list[bytes], **kw):
     """Turns ``finals`` (each after its ``partials``), frames streamed before each; results + stats."""
-    with Engine.from_bundle(bundle, EngineOptions(seed=0, focus_every=0, vision_stride="off", **kw)) as eng:
+    with Engine.from_bundle(bundle, EngineOptions.of(seed=0, focus_every=0, vision_stride="off", **kw)) as eng:
         out = []
         t = 0.0
         for k, (parts, final) in enumerate(zip(partials, finals)):
@@ -81,7 +81,7 @@ def test_wrong_partial_or_changed_context_gives_exactly_the_cold_answer(default_
     assert (ws.partials_hit, ws.partials_missed, ws.partials_encoded) == (0, 2, 2)
 
     # the same text, but a robot turn changed the context after the partial was encoded
-    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as eng:
+    with Engine.from_bundle(default_bundle, EngineOptions.of(seed=0)) as eng:
         eng.on_partial(FINAL)
         assert eng.wait_idle(60)
         eng.on_turn("Really?", None, 0.5, duration=0.0, from_robot=True)
@@ -94,14 +94,14 @@ def test_newest_partial_wins_and_a_mismatching_run_is_cancelled(default_bundle):
     """A newer partial cancels the run in flight for an older one (its session stops) and is
     encoded next; a run in flight for another prompt is cancelled at turn end, and the turn is
     answered cold."""
-    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as want_eng:
+    with Engine.from_bundle(default_bundle, EngineOptions.of(seed=0)) as want_eng:
         want = want_eng.on_turn(FINAL, None, 1.0, duration=0.0)
-    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as eng:
-        spec = eng._speculator
+    with Engine.from_bundle(default_bundle, EngineOptions.of(seed=0)) as eng:
+        spec = eng._parts.text_speculator
         runs: list[str] = []
         stopped: list[str] = []
-        real = eng._speculation_sessions
-        tokenizer = eng._turns.tokenizer
+        real = spec._make_sessions
+        tokenizer = eng._parts.models.tokenizer
 
         class Blocking:  # a text encoder whose run lasts until it is terminated
             def encode(self, ids, mask, run_options=None):
@@ -142,12 +142,12 @@ def test_newest_partial_wins_and_a_mismatching_run_is_cancelled(default_bundle):
 def test_a_matching_run_expected_to_end_later_than_a_cold_one_is_cancelled(default_bundle):
     """The run in flight is for the final prompt, but (by the running means) it would end later
     than the turn path's own run on both cores: it is cancelled and the turn goes cold."""
-    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as want_eng:
+    with Engine.from_bundle(default_bundle, EngineOptions.of(seed=0)) as want_eng:
         want = want_eng.on_turn(FINAL, None, 1.0, duration=0.0)
-    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as eng:
-        spec = eng._speculator
+    with Engine.from_bundle(default_bundle, EngineOptions.of(seed=0)) as eng:
+        spec = eng._parts.text_speculator
         started: list[bool] = []
-        real = eng._speculation_sessions
+        real = spec._make_sessions
 
         class Slow:
             def encode(self, ids, mask, run_options=None):
@@ -170,13 +170,13 @@ def test_a_matching_run_expected_to_end_later_than_a_cold_one_is_cancelled(defau
 
 
 def test_bad_partials_are_refused_and_off_means_off(stub_bundle):
-    with Engine.from_bundle(stub_bundle, EngineOptions(seed=0)) as eng:
+    with Engine.from_bundle(stub_bundle, EngineOptions.of(seed=0)) as eng:
         with pytest.raises(TurnError):
             eng.on_partial("")
         with pytest.raises(TurnError):
             eng.on_partial("bad\x00text")
         assert eng.stats().partials_received == 0
-    with Engine.from_bundle(stub_bundle, EngineOptions(seed=0, speculate=False)) as eng:
+    with Engine.from_bundle(stub_bundle, EngineOptions.of(seed=0, speculate=False)) as eng:
         eng.on_partial("hello")
         r = eng.on_turn("hello", None, 1.0, duration=0.0)
         assert NoteCode.SPECULATIVE_TEXT not in _codes(r) and eng.stats().partials_received == 0
@@ -194,9 +194,9 @@ def test_a_run_told_to_stop_that_ends_anyway_is_dropped_and_counted_once(default
     """A newer partial arrives while the run for the older one is on its last operator: the run
     returns normally although told to stop. It is dropped (counted superseded once, never also
     encoded), and the newer partial is encoded."""
-    with Engine.from_bundle(default_bundle, EngineOptions(seed=0)) as eng:
-        spec = eng._speculator
-        real = eng._speculation_sessions
+    with Engine.from_bundle(default_bundle, EngineOptions.of(seed=0)) as eng:
+        spec = eng._parts.text_speculator
+        real = spec._make_sessions
         newer_sent: list[bool] = []
 
         class LateStop:  # finishes its run after a newer partial has told it to stop

@@ -62,7 +62,7 @@ def test_a_served_session_is_recorded_privately_with_the_turns_frames_only(
     from ugotme.runtime.engine import Engine, EngineOptions
 
     root = tmp_path / "rec"
-    with Engine.from_bundle(stub_bundle, EngineOptions(seed=0)) as engine:
+    with Engine.from_bundle(stub_bundle, EngineOptions.of(seed=0)) as engine:
         rec = SessionRecorder(RecordOptions(root, frames="turns"), {"server": "test"}, BUNDLE)
         srv = Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20), observers=[rec]).start()
         link = link_to(srv)

@@ -50,11 +50,11 @@ def recording(tmp_path_factory: pytest.TempPathFactory, bundles: tuple[Path, Pat
     blank = encode(cv2.resize(canvas(), (640, 360)))
     root = tmp_path_factory.mktemp("rec")
     replies = []
-    options = EngineOptions(use_faces="always", seed=0)
+    options = EngineOptions.of(use_faces="always", seed=0)
     with Engine.from_bundle(bundle, options) as engine:
         m = engine.manifest
         rec = SessionRecorder(RecordOptions(root, frames="all"),
-                              {"server": "test", "engine_options": engine_options_record(options)},
+                              {"server": "test", "engine_options": engine_options_record(options.to_flat())},
                               bundle_identity(bundle, m.bundle_name, m.bundle_version))
         srv = Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20), observers=[rec]).start()
         link = link_to(srv, timeout_s=60.0)
@@ -155,7 +155,7 @@ def test_feed_is_the_one_input_path(bundles: tuple[Path, Path]) -> None:
     img, _ = speaker_scene()
     face = encode(cv2.resize(img, (640, 360), interpolation=cv2.INTER_AREA))
     outcomes: list = []
-    with Engine.from_bundle(bundles[0], EngineOptions(worker=False, use_faces="always")) as engine:
+    with Engine.from_bundle(bundles[0], EngineOptions.of(worker=False, use_faces="always")) as engine:
         items = [FrameInput(face, 0.0, 0), FrameInput(b"", 0.04, 1), FrameInput(face, 0.08, 2),
                  TurnInput("hello there", 0.0, 0.1, tag="a"), TurnInput("", 0.1, 0.2, tag="bad"),
                  ResetInput(), TurnInput("hello there", 0.0, 0.1, tag="b")]

@@ -95,7 +95,7 @@ def test_a_failing_int8_graph_falls_back_to_fp32_everywhere_it_shows(stub, tmp_p
     ref = make_session(path / "fusion.onnx").run(["logits"], feeds)[0]
     assert np.array_equal(bundle.sessions[ROLE_FUSION].run(["logits"], feeds)[0], ref)
 
-    with Engine(bundle, EngineOptions(seed=0, worker=False)) as eng:
+    with Engine(bundle, EngineOptions.of(seed=0, worker=False)) as eng:
         reply = eng.on_turn("I got the job!", 0.0, 1.5)
         assert NoteCode.INT8_FALLBACK in [n.code for n in reply.notes]
         stats = eng.stats()
@@ -169,7 +169,7 @@ def test_the_server_says_so_in_describe_stats_and_every_reply(stub, tmp_path):
     from ugotme.robot_client.link import LinkOptions, NativeLink
     from ugotme.server.server import Server, ServerOptions
 
-    engine = Engine.from_bundle(_with_int8_fusion(_copy(stub, tmp_path), scale=1.5), EngineOptions(seed=0))
+    engine = Engine.from_bundle(_with_int8_fusion(_copy(stub, tmp_path), scale=1.5), EngineOptions.of(seed=0))
     server = Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20)).start()
     link = NativeLink(LinkOptions(frame_port=server.frame_port, turn_port=server.turn_port, timeout_s=10.0))
     try:

@@ -491,7 +491,7 @@ def test_serves_the_real_engine_on_a_stub_bundle(tmp_path: Path, jpeg: bytes) ->
     from ugotme.runtime.engine import Engine, EngineOptions
 
     bundle = make_stub_bundle(tmp_path / "stub")
-    with Engine.from_bundle(bundle, EngineOptions(seed=0)) as eng:
+    with Engine.from_bundle(bundle, EngineOptions.of(seed=0)) as eng:
         srv = Server(eng, ServerOptions(frame_port=0, turn_port=0, poll_ms=20)).start()
         lk = link_to(srv, timeout_s=60.0)
         try:

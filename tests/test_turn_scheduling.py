@@ -1,7 +1,9 @@
 """Turn end owns the cores: the vision worker parks mid-frame at the detector's and encoder's
-checkpoints while a turn runs its graphs, finishes the parked frame afterwards (never lost, never
+yield points while a turn runs its graphs, finishes the parked frame afterwards (never lost, never
 redone), and the turn's answer equals the no-worker path's. Real MTCNN and face-encoder graphs
-(the default bundle) on scenes composed from the astronaut photo."""
+(the default bundle) on scenes composed from the astronaut photo; the test holds the worker at a
+yield point through the Engine's probe. (tests/test_scheduler.py and tests/test_schedule_fuzz.py
+cover the scheduler torch-free.)"""
 
 from __future__ import annotations
 
@@ -13,9 +15,11 @@ import numpy as np
 import pytest
 
 from ugotme.runtime.bundle.loader import open_bundle
-from ugotme.runtime.engine import Engine, EngineOptions
-from ugotme.runtime.vision.face_encoder import FaceEncoder
 from ugotme.runtime.bundle.manifest import ROLE_FACE
+from ugotme.runtime.engine import Engine, EngineOptions
+from ugotme.runtime.options import faces_fused
+from ugotme.runtime.scheduling.scheduler import Phase
+from ugotme.runtime.vision.face_encoder import FaceEncoder
 from ugotme.runtime.vision.mtcnn import FaceDetector, pyramid_scales
 from vision_scenes import speaker_scene
 
@@ -35,43 +39,78 @@ def scene_jpegs() -> list[bytes]:
     return [_jpeg(np.roll(small, 3 * i, axis=1)) for i in range(6)]
 
 
-def test_detector_and_encoder_call_their_checkpoint_between_stages(default_bundle):
+class Recorder:
+    """A yield point that records where it was asked."""
+
+    def __init__(self) -> None:
+        self.calls: list[bool] = []
+
+    def pause_here(self, in_encode: bool) -> None:
+        self.calls.append(in_encode)
+
+    def hurried(self) -> bool:
+        return False
+
+
+def test_detector_and_encoder_yield_between_stages(default_bundle):
     bundle = open_bundle(default_bundle)
-    det = FaceDetector.from_bundle(bundle)
-    calls: list[int] = []
-    det.checkpoint = lambda: calls.append(1)
+    at = Recorder()
+    det = FaceDetector.from_bundle(bundle, yield_point=at)
     img, _ = speaker_scene()
     small = cv2.resize(img, (640, 360), interpolation=cv2.INTER_AREA)
     faces = det.detect(small[:, :, ::-1], "BGR")
     assert faces  # the astronaut is found, so R-Net and O-Net ran
     levels = len(pyramid_scales(360, 640, bundle.manifest.detector))
-    assert len(calls) == levels + 2  # each P-Net scale, before R-Net, before O-Net
-    enc = FaceEncoder(bundle.sessions[ROLE_FACE], bundle.manifest.graphs[ROLE_FACE], max_batch=4)
-    enc_calls: list[int] = []
-    enc.checkpoint = lambda: enc_calls.append(1)
+    assert at.calls == [False] * (levels + 2)  # each P-Net scale, before R-Net, before O-Net
+    enc_at = Recorder()
+    enc = FaceEncoder(bundle.sessions[ROLE_FACE], bundle.manifest.graphs[ROLE_FACE], max_batch=4, yield_point=enc_at)
     out = enc.encode(np.zeros((9, *enc.face_shape), np.float32))
-    assert out.shape == (9, enc.dim) and len(enc_calls) == 3  # batches of 4, 4, 1
+    assert out.shape == (9, enc.dim) and enc_at.calls == [True] * 3  # batches of 4, 4, 1
 
 
 def _opts(**kw) -> EngineOptions:
-    return EngineOptions(seed=0, use_faces="always", focus_every=0, vision_stride="off", **kw)
+    return EngineOptions.of(seed=0, use_faces="always", focus_every=0, vision_stride="off", **kw)
+
+
+def _engine(bundle_dir, options: EngineOptions, probe) -> Engine:
+    """An Engine over the bundle whose probe is ``probe`` (it holds the worker where a test wants)."""
+    skip = () if faces_fused(options.turn.use_faces, open_bundle(bundle_dir).manifest) else (ROLE_FACE,)
+    return Engine(open_bundle(bundle_dir, options.bundle_options(), skip_roles=skip), options, probe=probe)
+
+
+class Hold:
+    """A probe that holds the worker at the first yield point ``where`` for which ``when()`` holds,
+    until ``go`` is set."""
+
+    def __init__(self, where: str, when=lambda: True) -> None:
+        self.where, self.when = where, when
+        self.reached, self.go = threading.Event(), threading.Event()
+
+    def __call__(self, point: str) -> None:
+        if point == self.where and not self.reached.is_set() and self.when():
+            self.reached.set()
+            assert self.go.wait(30)
+
+
+HELD = (Phase.YIELDING, Phase.PARKED, Phase.PARKED_IN_BATCH, Phase.FLUSHING, Phase.FINISHING, Phase.TURN)
 
 
 def _turn_while_held(eng: Engine, text: str, go: threading.Event):
-    """Answer a turn on its own thread; once it holds the worker, let the held frame go on."""
+    """Answer a turn on its own thread; once it holds the cores, let the held frame go on."""
     result: list = []
     turn = threading.Thread(target=lambda: result.append(eng.on_turn(text, 0.0, 1.0)))
     turn.start()
     deadline = time.monotonic() + 30
-    while eng._worker._no_turn.is_set() and time.monotonic() < deadline:
-        time.sleep(0.001)  # until the turn holds the worker
-    go.set()  # the held frame goes on to its checkpoint, where it parks
+    while eng._parts.scheduler.phase not in HELD and time.monotonic() < deadline:
+        time.sleep(0.001)  # until the turn holds the cores
+    go.set()  # the held frame goes on to its yield point, where it parks
     turn.join(60)
     assert not turn.is_alive() and result
     return result[0]
 
 
-@pytest.mark.parametrize("where, partial", [("detector", False), ("encoder", False), ("encoder", True)])
+@pytest.mark.parametrize("where, partial", [("yield", False), ("yield_in_encode", False),
+                                            ("yield_in_encode", True)])
 def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle, scene_jpegs, where, partial):
     """The worker is held inside a frame's cascade (or a batch of face encodings) when the turn
     arrives: it parks there (the text encoder runs while it is parked; a batch of the queued crops
@@ -84,23 +123,10 @@ def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle
         want = cold.on_turn("I can't believe it, that's amazing!", 0.0, 1.0)
 
     text_said = "I can't believe it, that's amazing!"
-    with Engine.from_bundle(default_bundle, _opts()) as eng:
-        worker = eng._worker
-        in_frame, go = threading.Event(), threading.Event()
-
-        def held_checkpoint() -> None:  # the first checkpoint of the first frame waits for the test
-            if not in_frame.is_set():
-                in_frame.set()
-                assert go.wait(30)
-            real()
-
-        if where == "detector":
-            real = eng._store.detector.checkpoint
-            eng._store.detector.checkpoint = held_checkpoint
-        else:
-            real = eng._store.encoder.checkpoint
-            eng._store.encoder.checkpoint = held_checkpoint
-        spec, encoder = eng._worker.speculation, eng._store.encoder
+    hold = Hold(where)
+    with _engine(default_bundle, _opts(), hold) as eng:
+        p = eng._parts
+        spec, encoder, sched = p.face_speculation, p.encoder, p.scheduler
         real_flush, real_split = spec.flush, encoder._run_split
         depth, max_depth, split_by = [0], [0], []
 
@@ -113,20 +139,20 @@ def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle
                 depth[0] -= 1
 
         def run_split(batch):  # on the worker's thread: whether the turn waits on this batch now
-            split_by.append((threading.current_thread().name, worker.turn_waits()))
+            split_by.append((threading.current_thread().name, sched.hurried()))
             return real_split(batch)
 
         spec.flush = flush  # type: ignore[method-assign]
         encoder._run_split = run_split  # type: ignore[method-assign]
         parked_while_encoding: list[bool] = []
-        text = eng._turns.text
+        text = p.models.text
         real_encode = text.encode
 
-        def idle() -> bool:  # parked at a checkpoint, or done with the queued crops, between frames
-            return worker.parked or not worker._lock.locked()
+        def idle() -> bool:  # parked at a yield point, or done with the queued crops, between units
+            return sched.phase in (Phase.PARKED, Phase.PARKED_IN_BATCH, Phase.TURN)
 
         def encode(ids, mask, *rest):
-            until = time.monotonic() + 30  # the held frame reaches its checkpoint once released
+            until = time.monotonic() + 30  # the held frame reaches its yield point once released
             while not idle() and time.monotonic() < until:
                 time.sleep(0.001)
             parked_while_encoding.append(idle())
@@ -135,17 +161,17 @@ def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle
         text.encode = encode  # type: ignore[method-assign]
         for i, data in enumerate(scene_jpegs):
             eng.push_frame(data, i / FPS, i)
-        assert in_frame.wait(30)
+        assert hold.reached.wait(30)
         if partial:  # encoded by the speculator while the worker is held
             eng.on_partial(text_said)
-            assert eng._speculator.wait_idle(30)
+            assert p.text_speculator.wait_idle(30)
             text.encode = real_encode  # type: ignore[method-assign]
             parked_while_encoding.append(True)
-        got = _turn_while_held(eng, text_said, go)
+        got = _turn_while_held(eng, text_said, hold.go)
         assert parked_while_encoding == [True]
         # flushes never nest; held inside one (encoder) there is one, while a frame held in its
         # detector may meet the turn before it asks for its queued crops (none then)
-        assert max_depth[0] == (1 if where == "encoder" else max_depth[0]) and max_depth[0] <= 1
+        assert max_depth[0] == (1 if where == "yield_in_encode" else max_depth[0]) and max_depth[0] <= 1
         # only a batch a turn waits on is split by the worker: at once after a speculated text;
         # without one only if the queued crops outlast the text encoder (timing: either may happen)
         worker_splits = [waits for name, waits in split_by if name == "ugotme-vision"]
@@ -153,12 +179,12 @@ def test_a_turn_parks_the_frame_in_flight_which_is_finished_later(default_bundle
         assert eng.wait_idle(60)
         s = eng.stats()
     # a batch of the crops the turn asked for (encode_queued) goes on instead of parking
-    assert s.frames_parked >= (0 if where == "encoder" and not partial else 1)
+    assert s.frames_parked >= (0 if where == "yield_in_encode" and not partial else 1)
     assert s.frames_decoded == len(scene_jpegs)  # the parked frame was finished, none redone or lost
-    assert s.frames_dropped == 0 and s.decode_errors == 0
+    assert s.frames_overwritten == 0 and s.decode_errors == 0
     assert got.face_frames == want.face_frames == len(scene_jpegs)
-    for lab, p in want.probabilities.items():
-        assert got.probabilities[lab] == pytest.approx(p, abs=1e-5)
+    for lab, prob in want.probabilities.items():
+        assert got.probabilities[lab] == pytest.approx(prob, abs=1e-5)
 
 
 def test_turns_while_streaming_keep_every_frame(default_bundle, scene_jpegs):
@@ -176,7 +202,7 @@ def test_turns_while_streaming_keep_every_frame(default_bundle, scene_jpegs):
             assert r.frames_in_window == 8 and r.face_frames == 8
         assert eng.wait_idle(60)
         s = eng.stats()
-    assert s.frames_decoded == 24 and s.frames_strided == 0 and s.frames_dropped == 0
+    assert s.frames_decoded == 24 and s.frames_strided == 0 and s.frames_overwritten == 0
 
 
 def test_a_tail_split_over_two_threads_encodes_as_one(default_bundle, scene_jpegs):
@@ -187,11 +213,11 @@ def test_a_tail_split_over_two_threads_encodes_as_one(default_bundle, scene_jpeg
             eng.push_frame(data, i / FPS, i)
         r = eng.on_turn("hello", 0.0, 1.0)
         assert r.face_frames == len(scene_jpegs)
-        store = eng._store
-        refs = eng._ring.window(0.0, 1.0)
+        store = eng._parts.store
+        refs = eng._parts.ring.window(0.0, 1.0)
         slots = [ref.slot for ref in refs]
         keys = [("test", i) for i in range(len(slots))]
-        neutral = np.zeros(eng._pre.shape, np.float32)
+        neutral = np.zeros(eng._parts.preprocessor.shape, np.float32)
         store.preprocess_crop(slots[0], neutral)
         store.encode_slots(slots, keys, neutral, threads=1)
         one = np.stack([store.embedding(ref) for ref in refs])
@@ -201,41 +227,38 @@ def test_a_tail_split_over_two_threads_encodes_as_one(default_bundle, scene_jpeg
     np.testing.assert_allclose(two, one, atol=1e-5)
 
 
+def _phase_at_turn_end(eng: Engine) -> list:
+    """The scheduler's phase each time a turn ends (DialogueState.end_turn, inside the hold)."""
+    p = eng._parts
+    seen: list = []
+    real_end = p.dialogue.end_turn
+
+    def end_turn(*a, **kw):
+        seen.append(p.scheduler.phase)
+        real_end(*a, **kw)
+
+    p.dialogue.end_turn = end_turn  # type: ignore[method-assign]
+    return seen
+
+
 def test_a_text_only_turn_does_not_wait_for_the_parked_frame(default_bundle, scene_jpegs):
     """Faces not fused (use_faces="auto", untrained encoder), bounded mode: the turn reads the
     store while the worker stays parked mid-frame, answers as the no-worker path, and the parked
     frame is finished after the turn (decoded once, the stream restarted after it)."""
     text = "I can't believe it, that's amazing!"
-    with Engine.from_bundle(default_bundle, EngineOptions(seed=0, worker=False)) as cold:
+    with Engine.from_bundle(default_bundle, EngineOptions.of(seed=0, worker=False)) as cold:
         want = cold.on_turn(text, 0.0, 1.0)
-    with Engine.from_bundle(default_bundle, EngineOptions(seed=0, focus_every=0)) as eng:
-        worker = eng._worker
-        real = worker.checkpoint
-        in_frame, go = threading.Event(), threading.Event()
-
-        def held_checkpoint() -> None:
-            if not in_frame.is_set():
-                in_frame.set()
-                assert go.wait(30)
-            real()
-
-        eng._store.detector.checkpoint = held_checkpoint
-        parked_at_end: list[bool] = []
-        real_end = worker.end_stream
-
-        def end_stream(end, now=True):
-            parked_at_end.append(worker.parked)
-            real_end(end, now)
-
-        worker.end_stream = end_stream  # type: ignore[method-assign]
+    hold = Hold("yield")
+    with _engine(default_bundle, EngineOptions.of(seed=0, focus_every=0), hold) as eng:
+        phases = _phase_at_turn_end(eng)
         for i, data in enumerate(scene_jpegs):
             eng.push_frame(data, i / FPS, i)
-        assert in_frame.wait(30)
-        got = _turn_while_held(eng, text, go)
+        assert hold.reached.wait(30)
+        got = _turn_while_held(eng, text, hold.go)
         assert eng.wait_idle(60)
         s = eng.stats()
-    assert parked_at_end == [True]  # the turn's vision bookkeeping ran with the frame parked
-    assert s.frames_decoded == len(scene_jpegs) and s.frames_dropped == 0
+    assert phases == [Phase.PARKED]  # the turn's vision bookkeeping ran with the frame parked
+    assert s.frames_decoded == len(scene_jpegs) and s.frames_overwritten == 0
     assert got.probabilities == pytest.approx(want.probabilities, abs=1e-6)
 
 
@@ -249,43 +272,36 @@ def test_a_cold_faces_turn_has_the_worker_encode_its_queued_crops_beside_the_tex
             cold.push_frame(data, i / FPS, i)
         want = cold.on_turn("Nobody told me about the party.", 0.0, 1.0)
 
-    with Engine.from_bundle(default_bundle, _opts(encode_batch=16)) as eng:
-        worker = eng._worker
-        real = worker.checkpoint
-        in_last, go = threading.Event(), threading.Event()
-
-        def held_checkpoint() -> None:  # the last frame's first checkpoint waits for the test
-            if eng._store.counters.frames_decoded == len(scene_jpegs) - 1 and not in_last.is_set():
-                in_last.set()
-                assert go.wait(30)
-            real()
-
-        eng._store.detector.checkpoint = held_checkpoint
+    box: dict = {}
+    hold = Hold("yield", when=lambda: box["eng"]._parts.store.counters.frames_decoded == len(scene_jpegs) - 1)
+    with _engine(default_bundle, _opts(encode_batch=16), hold) as eng:
+        box["eng"] = eng
+        spec = eng._parts.face_speculation
         queued_before: list[int] = []
         queued_during: list[int] = []
-        text = eng._turns.text
+        text = eng._parts.models.text
         real_encode = text.encode
 
         def encode(ids, mask, *rest):
-            queued_before.append(worker.speculation.pending)
-            go.set()
+            queued_before.append(spec.pending)
+            hold.go.set()
             until = time.monotonic() + 30
-            while worker.speculation.pending and time.monotonic() < until:
+            while spec.pending and time.monotonic() < until:
                 time.sleep(0.001)
-            queued_during.append(worker.speculation.pending)
+            queued_during.append(spec.pending)
             return real_encode(ids, mask, *rest)
 
         text.encode = encode  # type: ignore[method-assign]
         for i, data in enumerate(scene_jpegs):
             eng.push_frame(data, i / FPS, i)
-        assert in_last.wait(30)
+        assert hold.reached.wait(30)
         got = eng.on_turn("Nobody told me about the party.", 0.0, 1.0)
         s = eng.stats()
     assert queued_before == [len(scene_jpegs) - 1] and queued_during == [0]
     assert s.faces_encoded_stream >= len(scene_jpegs) - 1  # by the worker (the parked frame's: either)
     assert got.face_frames == want.face_frames == len(scene_jpegs)
-    for lab, p in want.probabilities.items():
-        assert got.probabilities[lab] == pytest.approx(p, abs=1e-5)
+    for lab, prob in want.probabilities.items():
+        assert got.probabilities[lab] == pytest.approx(prob, abs=1e-5)
 
 
 def test_a_bounded_faces_turn_leaves_the_frame_in_flight_to_the_worker(default_bundle, scene_jpegs):
@@ -299,40 +315,32 @@ def test_a_bounded_faces_turn_leaves_the_frame_in_flight_to_the_worker(default_b
         for i, data in enumerate(scene_jpegs[:-1]):
             cold.push_frame(data, i / FPS, i)
         want = cold.on_turn(text, 0.0, 1.0)
-    with Engine.from_bundle(default_bundle, EngineOptions(seed=0, use_faces="always", focus_every=0,
-                                                          encode_batch=16)) as eng:
-        worker = eng._worker
-        real = worker.checkpoint
-        in_last, go = threading.Event(), threading.Event()
-
-        def held_checkpoint() -> None:  # the last frame's first checkpoint waits for the test
-            if eng._store.counters.frames_decoded == n - 1 and not in_last.is_set():
-                in_last.set()
-                assert go.wait(30)
-            real()
-
-        eng._store.detector.checkpoint = held_checkpoint
+    box: dict = {}
+    hold = Hold("yield", when=lambda: box["eng"]._parts.store.counters.frames_decoded == n - 1)
+    with _engine(default_bundle, EngineOptions.of(seed=0, use_faces="always", focus_every=0, encode_batch=16),
+                 hold) as eng:
+        box["eng"] = eng
         for i, data in enumerate(scene_jpegs):
             eng.push_frame(data, i / FPS, i)
-        assert in_last.wait(30)
-        got = _turn_while_held(eng, text, go)  # it does not wait for the parked frame
+        assert hold.reached.wait(30)
+        got = _turn_while_held(eng, text, hold.go)  # it does not wait for the parked frame
         assert eng.wait_idle(60)
         s = eng.stats()
     assert got.face_frames == want.face_frames == n - 1
     assert got.frames_in_window == n and got.frames_skipped == 1
-    assert s.frames_decoded == n and s.frames_strided == 0 and s.frames_dropped == 0
+    assert s.frames_decoded == n and s.frames_strided == 0 and s.frames_overwritten == 0
     # the queued crops were encoded by the worker beside the text encoder; the parked frame's own
     # crop, queued after the turn had ended, was dropped with the restarted speculation
     assert s.faces_encoded_stream == n - 1 and s.faces_reused == n - 1 and s.faces_encoded_tail == 0
-    for lab, p in want.probabilities.items():
-        assert got.probabilities[lab] == pytest.approx(p, abs=1e-5)
+    for lab, prob in want.probabilities.items():
+        assert got.probabilities[lab] == pytest.approx(prob, abs=1e-5)
 
 
 def test_after_a_partial_the_worker_encodes_each_crop_as_it_comes(default_bundle, scene_jpegs):
     """Faces fused: once an interim transcript came, the worker encodes each speaker crop right
     after its frame (batches of one) instead of waiting for a full batch, until the turn ends."""
     with Engine.from_bundle(default_bundle, _opts(encode_batch=16)) as eng:
-        spec = eng._worker.speculation
+        spec = eng._parts.face_speculation
         real_flush = spec.flush
         limits: list = []
 
@@ -361,22 +369,3 @@ def test_after_a_partial_the_worker_encodes_each_crop_as_it_comes(default_bundle
         after = limits[mark:]
     assert 1 not in before and 1 not in after  # idle flushes only (limit None): batch 16 not reached
     assert during.count(1) == 3  # one crop per frame, as each frame was processed
-
-
-def test_a_turn_takes_the_store_quiet_only_from_a_worker_parked_outside_an_encoder_batch(default_bundle):
-    """quiet_for_turn: not parked -> False; parked in the detector -> True, and the turn's request
-    for queued crops is withdrawn (no flush starts while the turn reads); parked inside an encoder
-    batch, for a turn that encodes -> None (it must wait for the batch)."""
-    with Engine.from_bundle(default_bundle, _opts(worker=False)) as eng:
-        worker = eng._worker
-        with worker.paused() as pause:
-            pause.encode_queued()
-            assert worker.quiet_for_turn(encoder=True) is False
-            worker.parked, worker.parked_in_flush = True, True
-            assert worker.quiet_for_turn(encoder=True) is None
-            assert worker.quiet_for_turn(encoder=False) is True
-            pause.encode_queued()
-            worker.parked_in_flush = False
-            assert worker.quiet_for_turn(encoder=True) is True
-            assert not worker._wants_faces.is_set()
-            worker.parked = False

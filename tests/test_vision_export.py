@@ -34,9 +34,13 @@ def nets():
 
 
 @pytest.fixture(scope="module")
-def mtcnn_bundle(tmp_path_factory, nets):
-    folder = tmp_path_factory.mktemp("mtcnn_bundle")
-    return folder, export_mtcnn(folder, int8=True, nets=nets)
+def mtcnn_bundle(default_bundle):
+    """The session's default bundle: its MTCNN graphs are ``export_mtcnn(folder, int8=True)`` of the
+    real weights, which is what these tests check (the folder and the specs its manifest records)."""
+    from ugotme.runtime.bundle.manifest import Manifest
+
+    graphs = Manifest.load(default_bundle).graphs
+    return default_bundle, {role: graphs[role] for role in MTCNN_ROLES}
 
 
 def test_mtcnn_files_and_signatures(mtcnn_bundle):

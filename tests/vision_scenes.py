@@ -2,8 +2,8 @@
 
 Scenes are composed from the astronaut photo (skimage.data.astronaut(), a real face photo): her
 head centred on a 1280x720 canvas (the robot's camera size) plus copies at the sides as
-distractor faces. The ``mtcnn_dir`` fixture exports the real MTCNN graphs once per test module
-(needs torch: it skips cleanly without the export extra).
+distractor faces. The ``mtcnn_dir`` fixture gives the real MTCNN graphs, exported once per test
+session (conftest.py's ``mtcnn_graphs``; needs torch: it skips cleanly without the export extra).
 """
 
 from __future__ import annotations
@@ -71,16 +71,10 @@ def region_centre_x(region: tuple[int, int, int, int]) -> float:
 
 
 @pytest.fixture(scope="module")
-def mtcnn_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A folder with the real MTCNN graphs (mtcnn_pnet.onnx, ...), exported once per module."""
-    pytest.importorskip("torch")
-    from ugotme.export.graphs.vision import export_mtcnn
-
-    out = tmp_path_factory.mktemp("mtcnn")
-    specs = export_mtcnn(out)
-    for role in MTCNN_ROLES:
-        assert (out / specs[role].files["fp32"].file).is_file()
-    return out
+def mtcnn_dir(mtcnn_graphs: Path) -> Path:
+    """A folder with the real MTCNN graphs (mtcnn_pnet.onnx, ...): the session's one export
+    (``mtcnn_graphs`` in conftest.py); read or copy from it, never write into it."""
+    return mtcnn_graphs
 
 
 def mtcnn_sessions(folder: Path, threads: int = 2) -> tuple:

@@ -193,20 +193,37 @@ def _register_eval(sub: argparse._SubParsersAction) -> None:
                    help="score only the first N dialogues (0: all)")
     p.add_argument("--threads", type=cli_args.positive_int, default=1, help="onnxruntime intra-op threads per graph")
     p.add_argument("--json", type=cli_args.writable_file, default=None, help="write the figures as JSON")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="spread the dialogues over Ray actors (the cluster extra): 'auto' starts a local "
+                        "Ray runtime, any other value joins that cluster; the figures equal the in-process "
+                        "run's. Starting Ray and one engine per actor costs seconds")
+    p.add_argument("--actors", type=cli_args.positive_int,
+                   help="with --ray: how many actors (default: one per CPU of the cluster)")
     p.set_defaults(func=_run_eval)
+    cli_args.add_check(p, _actors_need_ray)
+
+
+def _actors_need_ray(args: argparse.Namespace) -> None:
+    if args.actors is not None and args.ray is None:
+        raise cli_args.UsageError("--actors", "only means something with --ray")
 
 
 def _run_eval(args: argparse.Namespace) -> int:
     from ugotme.runtime.errors import UGotMeError
 
     from ugotme.export.training.evaluate import EvalOptions, evaluate_bundle
-    from ugotme.export.training.metrics import format_table
+    from ugotme.metrics import format_table
 
     try:
+        if args.ray is not None:
+            from ugotme.cluster import require_ray
+
+            require_ray()
         result = evaluate_bundle(EvalOptions(
             bundle_dir=args.bundle, meld_dir=args.meld, split=args.split, videos_dir=args.videos,
             predictions=args.predictions, prompt=args.prompt, precision=args.precision,
-            limit_dialogues=args.limit_dialogues, threads=args.threads, json_path=args.json))
+            limit_dialogues=args.limit_dialogues, threads=args.threads, json_path=args.json,
+            ray=args.ray, actors=args.actors))
     except UGotMeError as exc:
         log.error("%s", exc)
         return 2

@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 FP32_FILE = "fusion.onnx"
 INT8_FILE = "fusion.int8.onnx"
 PADDINGS: tuple[str, ...] = ("exact", "dynamic")
-LOGIT_TOLERANCE = 1e-4  # fp32 ONNX vs torch, max abs logit difference (issue 2, item 5)
+LOGIT_TOLERANCE = 1e-4  # fp32 ONNX vs torch, max abs logit difference
 FRAME_COUNTS: tuple[int, ...] = (0, 1, 7, 100)  # whole-forward gate: short sequences and padding
 REAL_HEAD_ROWS = 8  # real prompts for the head-alone gate (the agreement/int8 gates use them all)
 # Reference variant, dynamic vs exact padding on real inputs: the padding quirk moves logits by up

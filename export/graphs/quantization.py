@@ -118,7 +118,7 @@ def quantize_static_qdq(fp32_path: Path, int8_path: Path, input_name: str,
             nodes_to_exclude=exclude,
             # No CalibMaxIntermediateOutputs: onnxruntime 1.32's MinMax calibrator drops each full group
             # of that many batches without reading it (collect_data clears before computing), so only
-            # the last len % N batches would calibrate. Both calibrators now hold every activation.
+            # the last len % N batches would calibrate. So both calibrators hold every activation.
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True}
             | ({} if percentile is None else {"CalibPercentile": percentile}))
     log.info("quantized %s -> %s (%.2f MB)", fp32_path.name, int8_path.name,

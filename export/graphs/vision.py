@@ -32,7 +32,7 @@ from ugotme.export.graphs.self_check import attach_self_check
 
 log = logging.getLogger(__name__)
 
-FP32_TOL = 1e-4  # max abs difference, ONNX fp32 vs torch (issue 2, item 5)
+FP32_TOL = 1e-4  # max abs difference, ONNX fp32 vs torch
 INT8_PROB_TOL = 0.05  # MTCNN int8: max abs face-probability deviation from fp32 on real inputs
 INT8_BOX_IOU = 0.9  # MTCNN int8: every fp32 face found again with IoU >= this, no extra faces
 INT8_SPEEDUP = 0.9  # MTCNN int8: kept only if its median latency is <= 0.9 x fp32's
@@ -323,8 +323,9 @@ INT8_FACE_REL = 0.15  # face encoder int8: deviation at most 15 % of the median 
 # Recipes (in words, node-name prefixes kept float, activation percentile or None for MinMax),
 # tried in order (most int8 first), the first that passes is kept. On the seed-0 random
 # BN-re-estimated encoder the second passes: rounding of the stem's activations grows most through
-# the network. The third is for encoders whose outliers the percentile clips (another random
-# encoder failed the second and passed the third; figures per recipe in docs/BENCHMARKS.md).
+# the network. The third is for encoders whose outliers the percentile clips (a random encoder
+# drawn from another generator state fails the second and passes the third; figures per recipe in
+# docs/BENCHMARKS_LOG.md).
 FACE_INT8_RECIPES: tuple[tuple[str, tuple[str, ...], float | None], ...] = (
     ("every convolution int8, MinMax ranges", (), None),
     ("the six stem convolutions kept float, 99.999th-percentile ranges", ("/conv2d_",), 99.999),

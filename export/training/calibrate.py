@@ -18,7 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ugotme.export.training.metrics import f1_report
+from ugotme.metrics import f1_report
 
 log = logging.getLogger(__name__)
 

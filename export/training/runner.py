@@ -12,7 +12,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from ugotme.export.training.metrics import F1Report, f1_report
+from ugotme.metrics import F1Report, f1_report
 from ugotme.export.training.data import (Example, FaceStore, TextStateCache, bf16_autocast, encoder_layers,
                                          index_batches, pad_ids)
 from ugotme.export.training.options import TrainOptions

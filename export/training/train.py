@@ -38,7 +38,7 @@ from ugotme.runtime.bundle.manifest import LABELS, FacePreprocess, TextConfig
 
 from ugotme.export.training import meld
 from ugotme.export.models.checkpoint import save_checkpoint
-from ugotme.export.training.metrics import F1Report, format_table
+from ugotme.metrics import F1Report, format_table
 from ugotme.export.training.data import (Example, FaceStore, TextStateCache, build_examples, encoder_layers,
                                          index_batches, load_text_encoder, text_config_for)
 from ugotme.export.training.options import PRESETS, TrainError, TrainOptions, architecture, options_for_preset

@@ -115,7 +115,7 @@ def run_infer(opts: InferOptions, out: Optional[TextIO] = None) -> int:
         raise ValueError(f"{opts.video}: cannot open the video")
     fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
     width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-    engine_opts = EngineOptions(precision=opts.precision, frame_selection=opts.frame_selection,
+    engine_opts = EngineOptions.of(precision=opts.precision, frame_selection=opts.frame_selection,
                                 worker=opts.worker, seed=opts.seed, detect_max_side=opts.detect_max_side,
                                 vision_stride="off",  # offline: every frame, whatever the host's speed
                                 neutral_anchor=opts.neutral_anchor,

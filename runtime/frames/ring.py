@@ -32,7 +32,7 @@ import math
 import mmap
 import threading
 from dataclasses import dataclass
-from typing import Optional, Union
+from typing import Callable, Optional, Union
 
 import numpy as np
 
@@ -112,6 +112,18 @@ class FrameRing:
         timestamp: acquisition time in seconds (finite). fmt: see jpeg.FRAME_FORMATS.
         """
         try:
+            mv, timestamp, code = self._check(data, timestamp, seq, fmt, width, height)
+        except FrameDecodeError:
+            with self._cond:
+                self.refused += 1
+            raise
+        return self._write(mv, timestamp, seq, code, width, height)
+
+    def _check(self, data: Buffer, timestamp: float, seq: int, fmt: str, width: Optional[int],
+               height: Optional[int]) -> tuple[memoryview, float, int]:
+        """The frame as the ring stores it (bytes, stamp, format code), or FrameDecodeError: what
+        can be told without decoding (size, stamp, seq, raw size, a JPEG's header dimensions)."""
+        try:
             code = FRAME_FORMATS.index(normalise_format(fmt))
             mv = memoryview(data)
             if mv.format != "B" or mv.ndim != 1 or not mv.c_contiguous:
@@ -150,14 +162,14 @@ class FrameRing:
                     pass  # corrupt: stored, then found and counted by the decoder like any corrupt JPEG
                 else:
                     check_frame_size(*size, self.max_pixels)  # refused before anyone decodes it
-        except FrameDecodeError:
-            with self._cond:
-                self.refused += 1
-            raise
         except TypeError as exc:
-            with self._cond:
-                self.refused += 1
             raise FrameDecodeError(f"frame data is not bytes-like: {exc}") from exc
+        return mv, timestamp, code
+
+    def _write(self, mv: memoryview, timestamp: float, seq: int, code: int, width: Optional[int],
+               height: Optional[int]) -> int:
+        """Copy a checked frame into the oldest slot; returns its index."""
+        n = mv.nbytes
         with self._cond:
             index = self._next
             slot = index % self.capacity
@@ -242,13 +254,14 @@ class FrameRing:
         """False when the slot has been (or is being) overwritten since ``ref`` was taken."""
         return int(self._gen[ref.slot]) == ref.index
 
-    def wait_for_push(self, index: int, timeout: float) -> bool:
-        """Block until a frame with index >= ``index`` has been pushed (True) or timeout (False)."""
+    def wait_for_push(self, index: int, timeout: float, wake_if: Callable[[], bool] = lambda: False) -> bool:
+        """Block until a frame with index >= ``index`` has been pushed (True), ``wake_if()`` holds
+        (tested under the ring's lock, after every ``wake``) or timeout (False)."""
         with self._cond:
-            return self._cond.wait_for(lambda: self._next > index, timeout)
+            return self._cond.wait_for(lambda: self._next > index or wake_if(), timeout)
 
     def wake(self) -> None:
-        """Wake waiting readers (used at shutdown)."""
+        """Wake waiting readers so they test their ``wake_if`` again (a dialogue change, shutdown)."""
         with self._cond:
             self._cond.notify_all()
 

@@ -5,7 +5,7 @@ face crop and its embedding with the key of the neutral face it was encoded agai
 wrote it). Storage is preallocated (``np.zeros``: pages are committed only when used). Crops are
 kept in the bundle's channel order, and none at all when nothing is encoded (``encode=False``:
 faces are detected, tracked and counted only). Not thread-safe: the vision worker's pause lock
-serialises its users.
+and the scheduler serialise its users.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ class VisionCounters:
 
     frames_decoded: int = 0
     decode_errors: int = 0
-    frames_dropped: int = 0  # overwritten in the ring before or while being processed
+    frames_overwritten: int = 0  # overwritten in the ring before or while being processed
     frames_strided: int = 0  # skipped, never used: by the worker's backlog rule or at a turn's end
     frames_strided_turn_end: int = 0  # ... of them, the ended utterance's frames its turn's tail left out
     faces_found: int = 0  # processed frames with at least one speaker candidate
@@ -138,6 +138,10 @@ class FrameStore:
         return self._emb[ref.slot]
 
     # --- writing them ----------------------------------------------------------------------
+    def count_overwritten(self, frames: int) -> None:
+        """Frames the ring overwrote before the worker reached them."""
+        self.counters.frames_overwritten += frames
+
     def mark_strided(self, ref: FrameRef, turn_end: bool = False) -> None:
         """Skip ``ref`` for good (counted); ``turn_end``: left out by a turn's bounded tail."""
         self._set_status(ref, FrameStatus.STRIDED)
@@ -161,7 +165,7 @@ class FrameStore:
                 self._set_status(ref, FrameStatus.DECODE_ERROR)
                 self.counters.decode_errors += 1
             else:
-                self.counters.frames_dropped += 1
+                self.counters.frames_overwritten += 1
             return None
 
     def _crop_into(self, slot: int, image: np.ndarray, order: str, face: FaceBox) -> bool:
@@ -182,7 +186,7 @@ class FrameStore:
         frame was overwritten while it was read.
         """
         if not self.ring.is_current(ref):
-            self.counters.frames_dropped += 1
+            self.counters.frames_overwritten += 1
             return Processed(FrameStatus.DROPPED)
         frame = self.decode(ref)
         if frame is None:
@@ -192,7 +196,7 @@ class FrameStore:
         pick = track.update(faces, frame.width) if track is not None else None
         cropped = pick is not None and self._crop_into(s, frame.image, frame.channel_order, faces[pick])
         if not self.ring.is_current(ref):  # overwritten while we read it: discard everything
-            self.counters.frames_dropped += 1
+            self.counters.frames_overwritten += 1
             return Processed(FrameStatus.DROPPED)
         self._index[s], self._status[s], self._width[s] = ref.index, FrameStatus.OK, frame.width
         self._height[s] = frame.image.shape[0]

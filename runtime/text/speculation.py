@@ -19,15 +19,16 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 import onnxruntime as ort
 
 from ugotme.runtime.turn.fusion import Fusion
+from ugotme.runtime.scheduling.probe import Probe, no_probe
 from ugotme.runtime.text.prompt import Turn
 from ugotme.runtime.text.encoder import TextEncoder
-from ugotme.runtime.turn.models import Prompt, TextStates, TurnPath
+from ugotme.runtime.turn.models import Prompt, TextStates, TurnModels
 
 log = logging.getLogger(__name__)
 
@@ -69,8 +70,12 @@ class Speculated:
 class TextSpeculator:
     """The speculation thread (``start()``), its sessions (made on the first partial) and its counters."""
 
-    def __init__(self, turns: TurnPath, sessions: Callable[[], SpeculationSessions], face_dim: int) -> None:
-        self._turns = turns
+    def __init__(self, models: TurnModels, context: Callable[[], Sequence[Turn]],
+                 sessions: Callable[[], SpeculationSessions], face_dim: int, probe: Probe = no_probe) -> None:
+        """context: the dialogue's previous turns, as an immutable copy (``DialogueState.context``)."""
+        self._models = models
+        self._context = context
+        self._probe = probe
         self._make_sessions = sessions
         self._sessions: Optional[SpeculationSessions] = None
         self._no_faces = np.zeros((0, face_dim), np.float32)
@@ -95,6 +100,7 @@ class TextSpeculator:
         """Take a partial transcript (already admitted); never waits for inference. It supersedes
         the one waiting and cancels the run in flight for an older one (only the newest can still
         become the final text), unless it repeats that run's text."""
+        self._probe("partial")
         with self._cond:
             c = self._counters
             c.partials_received += 1
@@ -146,6 +152,7 @@ class TextSpeculator:
         flight is cancelled and waited for, so the turn gets the cores. No run starts until
         ``release``. Returns it and the ms waited."""
         t0 = time.perf_counter()
+        self._probe("claim")
         with self._cond:
             self._turn_active = True
             had = self._since_turn > 0
@@ -156,8 +163,8 @@ class TextSpeculator:
             if self._running is not None and self._run_options is not None and (
                     self._running != prompt.key or not self._worth_waiting()):
                 self._run_options.terminate = True
-            while self._running is not None:
-                self._cond.wait(0.05)
+            while self._running is not None:  # the run's end notifies
+                self._cond.wait()
             done = self._done if self._done is not None and self._done.key == prompt.key else None
             if done is not None:
                 self._counters.partials_hit += 1
@@ -215,8 +222,9 @@ class TextSpeculator:
                     self._cond.notify_all()
 
     def _run(self, turn: Turn, sessions: SpeculationSessions) -> None:
-        prompt = self._turns.prompt(turn, self._turns.context.turns)  # the context as it is now
+        prompt = self._models.prompt(turn, self._context())  # the context as it is now (a copy)
         options = ort.RunOptions()
+        self._probe("speculate")
         with self._cond:
             if self._turn_active or self._stop:  # the turn overtook it: its own prompt is encoded
                 self._counters.partials_superseded += 1
@@ -227,8 +235,8 @@ class TextSpeculator:
             self._run_started = time.perf_counter()
         done: Optional[Speculated] = None
         try:
-            states = self._turns.encode(prompt, sessions.text, options)
-            probs = (self._turns.fuse(states, self._no_faces, sessions.fusion)
+            states = self._models.encode(prompt, sessions.text, options)
+            probs = (self._models.fuse(states, self._no_faces, sessions.fusion)
                      if sessions.fusion is not None and not options.terminate else None)
             done = Speculated(prompt.key, states, probs)
         except Exception as exc:  # onnxruntime raises its own types when terminated

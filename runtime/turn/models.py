@@ -1,7 +1,7 @@
-"""The turn path: dialogue context + prompt -> tokenizer -> text encoder -> fusion -> policy.
+"""A turn's models: prompt -> tokenizer -> text encoder -> fusion -> policy.
 
-``TurnPath`` owns the turn's models and the dialogue context; each step returns a value with its
-time, and ``answer`` builds the one ``TurnResult`` of a human turn by keyword.
+``TurnModels`` holds one bundle's text side, fusion and policy and keeps no dialogue state (the
+context is passed in: ``turn.dialogue`` owns it); each step returns a value with its time.
 """
 
 from __future__ import annotations
@@ -25,12 +25,12 @@ from ugotme.runtime.bundle.manifest import LABELS, ROLE_FUSION, ROLE_TEXT, Manif
 from ugotme.runtime.notes import Note, NoteCode
 from ugotme.runtime.turn.policy import ExpressionPolicy
 from ugotme.runtime.results import StageTimings, TurnResult, UsedFace
-from ugotme.runtime.text.prompt import DialogueContext, Tokenizer, Turn, build_input_ids, pad_batch, render
+from ugotme.runtime.text.prompt import Tokenizer, Turn, build_input_ids, pad_batch, render
 from ugotme.runtime.text.encoder import TextEncoder
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TurnPath", "Prompt", "TextStates", "Answer"]
+__all__ = ["TurnModels", "Prompt", "TextStates", "Answer"]
 
 
 @dataclass(frozen=True)
@@ -68,8 +68,8 @@ class Answer:
     policy_ms: float
 
 
-class TurnPath:
-    """The text side, the fusion and the policy of one bundle, and the dialogue context."""
+class TurnModels:
+    """The text side, the fusion and the policy of one bundle."""
 
     def __init__(self, bundle: Bundle, *, context_turns: Optional[int], prompt: str, max_frames: int,
                  policy: ExpressionPolicy) -> None:
@@ -82,7 +82,7 @@ class TurnPath:
         turns = context_turns if context_turns is not None else m.text.context_turns
         self.text_cfg = dataclasses.replace(m.text, context_turns=turns)
         self.template = m.text.training_prompt if prompt == "training" else m.text.deployment_prompt
-        self.context = DialogueContext(turns)
+        self.context_turns = turns
         self.policy = policy
         self.max_frames = max_frames
         self.text_tokens = min(m.text.max_tokens, m.fusion.text_tokens)
@@ -115,12 +115,11 @@ class TurnPath:
         face_emb, face_mask = pad_faces(face_embeddings, m.fusion)
         self.fusion.logits(states, mask, face_emb, face_mask)
 
-    def prompt(self, turn: Turn, context: Optional[Sequence[Turn]] = None) -> Prompt:
-        """Tokenise ``turn`` with the dialogue context (``context``: these turns instead)."""
+    def prompt(self, turn: Turn, context: Sequence[Turn]) -> Prompt:
+        """Tokenise ``turn`` after the previous turns ``context`` (oldest first)."""
         m: Manifest = self.manifest
         t = time.perf_counter()
-        turns = self.context.turns if context is None else list(context)
-        ids = build_input_ids(self.tokenizer, turns, turn, self.template, self.text_cfg)[-self.text_tokens:]
+        ids = build_input_ids(self.tokenizer, list(context), turn, self.template, self.text_cfg)[-self.text_tokens:]
         pad_to = self.text_tokens if m.fusion.padding == "exact" else None
         ids2, mask2 = pad_batch([ids], pad_to, m.text.pad_id)
         return Prompt(ids2, mask2, (time.perf_counter() - t) * 1e3)
@@ -133,10 +132,6 @@ class TurnPath:
         states = (enc.encode(prompt.ids, prompt.mask) if run_options is None
                   else enc.encode(prompt.ids, prompt.mask, run_options))
         return TextStates(states, prompt.mask, prompt.tokenize_ms, (time.perf_counter() - t) * 1e3)
-
-    def text_states(self, turn: Turn) -> TextStates:
-        """Tokenise ``turn`` with the context and run the text encoder."""
-        return self.encode(self.prompt(turn))
 
     def fuse(self, text: TextStates, face_embeddings: np.ndarray, fusion: Optional[Fusion] = None) -> np.ndarray:
         """Fusion + softmax (``fusion``: another session of the same graph): probabilities (7,)."""

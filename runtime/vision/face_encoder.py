@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import logging
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Optional
+from typing import Optional
 
 import numpy as np
 import onnxruntime as ort
 
 from ugotme.runtime.errors import ManifestError
+from ugotme.runtime.vision.yield_point import NO_YIELD, YieldPoint
 from ugotme.runtime.bundle.manifest import GraphSpec
 
 log = logging.getLogger(__name__)
@@ -21,12 +22,13 @@ class FaceEncoder:
     Input (N, 3, S, S) float32 in the manifest's FacePreprocess layout (channel order, scaling;
     neutral deltas in [-2, 2] with ``delta_first_face``), output (N, D) float32 embeddings
     (D = 512 for InceptionResnetV1). Large batches are run in chunks of ``max_batch``; with
-    ``threads=2`` (or when ``hurry`` says a turn waits on this batch) each chunk is split between the
+    ``threads=2`` (or when its yield point says a turn waits on this batch) each chunk is split between the
     calling thread and a helper thread, both running the one session: both cores, no second copy
     of the weights.
     """
 
-    def __init__(self, session: ort.InferenceSession, spec: GraphSpec, max_batch: int = 16) -> None:
+    def __init__(self, session: ort.InferenceSession, spec: GraphSpec, max_batch: int = 16,
+                 yield_point: YieldPoint = NO_YIELD) -> None:
         if len(spec.inputs) != 1 or len(spec.outputs) != 1:
             raise ManifestError(f"face_encoder: expected 1 input and 1 output, manifest has "
                                 f"{spec.input_names} -> {spec.output_names}")
@@ -36,10 +38,7 @@ class FaceEncoder:
         self.face_shape = tuple(int(d) for d in spec.inputs[0].shape[1:])
         self.dim = int(spec.outputs[0].shape[-1])
         self.max_batch = max(1, int(max_batch))
-        # called before each batch so the vision worker can yield to a turn between batches
-        self.checkpoint: Callable[[], None] = _no_checkpoint
-        # asked after the checkpoint: a turn is waiting for this batch (its core is idle): split it
-        self.hurry: Callable[[], bool] = _not_hurried
+        self._yield = yield_point  # before each batch: the vision worker may park there for a turn
         self._helper: Optional[ThreadPoolExecutor] = None  # the second thread of a split batch
 
     def encode(self, faces: np.ndarray, threads: int = 1) -> np.ndarray:
@@ -52,9 +51,9 @@ class FaceEncoder:
             return np.zeros((0, self.dim), np.float32)
         parts = []
         for i in range(0, n, self.max_batch):
-            self.checkpoint()
+            self._yield.pause_here(in_encode=True)
             batch = np.ascontiguousarray(faces[i:i + self.max_batch])
-            split = len(batch) > 1 and (threads > 1 or self.hurry())
+            split = len(batch) > 1 and (threads > 1 or self._yield.hurried())
             parts.append(self._run_split(batch) if split else self._run(batch))
         return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=0)
 
@@ -79,11 +78,3 @@ class FaceEncoder:
             self._helper.shutdown(wait=True)
             self._helper = None
 
-
-def _no_checkpoint() -> None:
-    """The default checkpoint: nothing to yield to."""
-
-
-def _not_hurried() -> bool:
-    """The default: nobody waits on a batch."""
-    return False

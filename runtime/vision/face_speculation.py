@@ -36,7 +36,7 @@ from ugotme.runtime.frames.decode import DecodedFrame
 from ugotme.runtime.results import FaceBox
 from ugotme.runtime.frames.ring import FrameRef
 
-__all__ = ["Speculation", "SpeculationCounters", "focus_region", "FOCUS_WIDTHS", "FOCUS_MIN_FACE"]
+__all__ = ["FaceSpeculation", "SpeculationCounters", "focus_region", "FOCUS_WIDTHS", "FOCUS_MIN_FACE"]
 
 FOCUS_WIDTHS = 3.0  # the focus region is this many face widths wide (and high), centred on the box
 FOCUS_MIN_FACE = 0.7  # ... for faces of at least this fraction of the box's side (no face shrinks 30 % a frame)
@@ -56,14 +56,14 @@ def focus_region(box: tuple[float, float, float, float], min_size: float
 
 @dataclass
 class SpeculationCounters:
-    """The worker's speculation counts since start-up (owned by the Speculation)."""
+    """The worker's speculation counts since start-up (owned by the FaceSpeculation)."""
 
     frames_focused: int = 0  # frames the worker detected around the tracked speaker only (refined or its region)
     frames_refined: int = 0  # ... of them, found by O-Net alone on the speaker's last box (focus_refine)
     faces_encoded_stream: int = 0  # faces the worker encoded speculatively while streaming
 
 
-class Speculation:
+class FaceSpeculation:
     """The worker's running track, anchor and queue of crops to encode (see the module docstring).
     Not thread-safe: used under the vision worker's pause lock."""
 

@@ -39,7 +39,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -48,6 +48,7 @@ import onnxruntime as ort
 from ugotme.runtime.vision import boxes as bx
 from ugotme.runtime.bundle.loader import Bundle
 from ugotme.runtime.errors import ManifestError
+from ugotme.runtime.vision.yield_point import NO_YIELD, YieldPoint
 from ugotme.runtime.frames.decode import BGR, CHANNEL_ORDERS, RGB
 from ugotme.runtime.bundle.manifest import ROLE_ONET, ROLE_PNET, ROLE_RNET, DetectorConfig, graph_signature
 from ugotme.runtime.results import FaceBox
@@ -119,7 +120,7 @@ class FaceDetector:
 
     def __init__(self, pnet: ort.InferenceSession, rnet: ort.InferenceSession,
                  onet: ort.InferenceSession, config: DetectorConfig,
-                 options: DetectorOptions = DetectorOptions()) -> None:
+                 options: DetectorOptions = DetectorOptions(), yield_point: YieldPoint = NO_YIELD) -> None:
         if config.channel_order not in CHANNEL_ORDERS:
             raise ManifestError(f"detector channel_order {config.channel_order!r} not in {CHANNEL_ORDERS}")
         self.config = config
@@ -130,18 +131,18 @@ class FaceDetector:
         self._level_buffer = np.empty(0, np.float32)  # reused P-Net input storage
         self._integral = np.empty((0, 0, 3), np.int32)  # reused summed-area table
         self._plans: dict[tuple[int, int], list[tuple[float, int, int]]] = {}
-        # called between cascade stages so the vision worker can yield to a turn mid-frame
-        self.checkpoint: Callable[[], None] = _no_checkpoint
+        self._yield = yield_point  # between cascade stages: the vision worker may park there for a turn
 
     @classmethod
-    def from_bundle(cls, bundle: Bundle, options: DetectorOptions = DetectorOptions()) -> "FaceDetector":
+    def from_bundle(cls, bundle: Bundle, options: DetectorOptions = DetectorOptions(),
+                    yield_point: YieldPoint = NO_YIELD) -> "FaceDetector":
         """Build from an opened bundle (open_bundle, or open_graphs with the three MTCNN roles)."""
         sessions = bundle.sessions
         missing = [r for r in (ROLE_PNET, ROLE_RNET, ROLE_ONET) if r not in sessions]
         if missing:
             raise ManifestError(f"bundle has no session for {missing}")
         return cls(sessions[ROLE_PNET], sessions[ROLE_RNET], sessions[ROLE_ONET],
-                   bundle.manifest.detector, options)
+                   bundle.manifest.detector, options, yield_point)
 
     # --- public -------------------------------------------------------------------------------
 
@@ -292,7 +293,7 @@ class FaceDetector:
         # Stage 1: P-Net over the pyramid.
         per_level = []
         for scale, lh, lw in plan:
-            self.checkpoint()
+            self._yield.pause_here(in_encode=False)
             x = self._level_buffer[:3 * lh * lw].reshape(1, 3, lh, lw)
             if integral is not None:
                 level = bx.area_resize_image(integral, lh, lw)
@@ -314,7 +315,7 @@ class FaceDetector:
             integral = self._integral_of(image)
 
         # Stage 2: R-Net on 24x24 crops.
-        self.checkpoint()
+        self._yield.pause_here(in_encode=False)
         boxes, crops = self._crops(integral, boxes, w, h, self._rnet.crop, ch)
         if len(boxes) == 0:
             return empty
@@ -328,7 +329,7 @@ class FaceDetector:
             return empty
 
         # Stage 3: O-Net on 48x48 crops, landmarks, final NMS.
-        self.checkpoint()
+        self._yield.pause_here(in_encode=False)
         boxes, crops = self._crops(integral, boxes, w, h, self._onet.crop, ch)
         if len(boxes) == 0:
             return empty
@@ -382,8 +383,6 @@ def _check_image(image: object, channel_order: Optional[str] = None) -> None:
         raise ValueError(f"channel_order {channel_order!r} not in {CHANNEL_ORDERS}")
 
 
-def _no_checkpoint() -> None:
-    """The default checkpoint: nothing to yield to."""
 
 
 def _face_boxes(boxes: np.ndarray, points: np.ndarray) -> list[FaceBox]:

@@ -23,7 +23,7 @@ from ugotme.runtime.frames.store import FrameStatus, FrameStore
 from ugotme.runtime.notes import Note, NoteCode
 from ugotme.runtime.results import UsedFace
 from ugotme.runtime.frames.ring import FrameRef
-from ugotme.runtime.vision.face_speculation import Speculation
+from ugotme.runtime.vision.face_speculation import FaceSpeculation
 
 __all__ = ["TurnFaceRequest", "TurnFaces", "turn_faces", "face_notes", "select_frames", "FRAME_SELECTIONS",
            "FrameSelection"]
@@ -102,7 +102,7 @@ class NeutralSource(enum.Enum):
     WINDOW = "window"  # the sequence's own first face
 
 
-def _neutral_for(spec: Speculation, first: tuple[FrameRef, int], req: TurnFaceRequest
+def _neutral_for(spec: FaceSpeculation, first: tuple[FrameRef, int], req: TurnFaceRequest
                  ) -> tuple[Hashable, NeutralSource]:
     """The key of the neutral face for a sequence starting with ``first``, and where it comes from."""
     if req.neutral is not None:
@@ -167,7 +167,7 @@ def _track_window(store: FrameStore, refs: list[FrameRef], req: TurnFaceRequest)
     return _Window(seq, len(todo), strided, failed, notes)
 
 
-def _limit_faces(store: FrameStore, spec: Speculation, keep: list[tuple[FrameRef, int]],
+def _limit_faces(store: FrameStore, spec: FaceSpeculation, keep: list[tuple[FrameRef, int]],
                  req: TurnFaceRequest, notes: list[Note]) -> list[tuple[FrameRef, int]]:
     """Keep at most ``face_limit`` of the faces that need encoding now (a uniform subset; faces
     already encoded cost nothing and stay)."""
@@ -195,7 +195,7 @@ def _used(store: FrameStore, faces: list[tuple[FrameRef, int]]) -> list[UsedFace
     return out
 
 
-def turn_faces(store: FrameStore, spec: Speculation, refs: list[FrameRef], req: TurnFaceRequest) -> TurnFaces:
+def turn_faces(store: FrameStore, spec: FaceSpeculation, refs: list[FrameRef], req: TurnFaceRequest) -> TurnFaces:
     """Face embeddings for the frames ``refs`` (one turn's window, sorted by timestamp).
 
     Counting: ``frames_skipped`` = strided + faces not selected (max_frames, face_limit);

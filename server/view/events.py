@@ -22,7 +22,7 @@ from .clients import ClientCounts
 from .state import FramePick
 
 __all__ = ["EVENT_HELLO", "EVENT_FRAME", "EVENT_TURN", "EVENT_RESET", "EVENT_FIGURES",
-           "hello_data", "frame_data", "turn_data", "reset_data", "Figures"]
+           "hello_data", "frame_data", "turn_data", "reset_data", "Figures", "jpeg_of"]
 
 EVENT_HELLO = "hello"
 EVENT_FRAME = "frame"
@@ -47,7 +47,7 @@ def _vision_data(v: FrameVision) -> dict[str, Any]:
             "active": v.active, "focus": list(v.focus) if v.focus is not None else None}
 
 
-def _jpeg_of(frame: FrameReceived) -> Optional[bytes]:
+def jpeg_of(frame: FrameReceived) -> Optional[bytes]:
     """The frame as JPEG bytes: as received for JPEG, encoded here for raw formats (None if not
     decodable: the engine refused it or it is damaged)."""
     if frame.fmt == FORMAT_JPEG:
@@ -64,7 +64,7 @@ def _jpeg_of(frame: FrameReceived) -> Optional[bytes]:
 
 def frame_data(pick: FramePick) -> Optional[dict[str, Any]]:
     """A frame event: the JPEG (base64) with its header and the vision result drawn over it."""
-    jpeg = _jpeg_of(pick.frame)
+    jpeg = jpeg_of(pick.frame)
     if jpeg is None:
         return None
     f = pick.frame
@@ -108,7 +108,7 @@ class Figures:
         return _Sample(wall=time.monotonic(), cpu=time.process_time(),
                        received=int(snap.get("frames_received", 0)), decoded=int(snap.get("frames_decoded", 0)),
                        strided=int(engine.get("frames_strided", 0)),
-                       dropped=int(snap.get("frames_dropped", 0)) + int(engine.get("frames_dropped", 0)))
+                       dropped=int(snap.get("frames_dropped", 0)) + int(engine.get("frames_overwritten", 0)))
 
     def compute(self, clients: ClientCounts, frames_shown: int) -> Optional[dict[str, Any]]:
         """The figures since the previous call (None on the first: no interval yet)."""

@@ -1,17 +1,22 @@
 """The view's HTTP side (standard library ``http.server``): the page and its script and style from
-the package, and ``/events``, the Server-Sent Events stream. One thread accepts; each request runs
-on its own thread (a browser's stream thread only writes its own outbox, with a send timeout)."""
+the package, ``/events``, the Server-Sent Events stream, and the owner's ``Route`` objects (the
+label posts, a recording's frames). One thread accepts; each request runs on its own thread (a
+browser's stream thread only writes its own outbox, with a send timeout)."""
 
 from __future__ import annotations
 
+import json
 import logging
 import socket
 import threading
+from dataclasses import dataclass
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
-from typing import Callable, Optional
+from typing import Any, Callable, Optional, Protocol, Sequence
 from urllib.parse import parse_qs, quote, urlsplit
+
+from ugotme.wire.security import is_loopback
 
 from .access import ViewOptions, token_ok
 from .clients import Clients, Outbox, TooManyClients
@@ -19,12 +24,13 @@ from .sse import KEEPALIVE, retry_line
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ViewHTTPServer", "STATIC_FILES", "static_bytes"]
+__all__ = ["ViewHTTPServer", "STATIC_FILES", "static_bytes", "Reply", "Route"]
 
 # path -> (file in static/, content type)
 STATIC_FILES: dict[str, tuple[str, str]] = {
     "/": ("index.html", "text/html; charset=utf-8"),
     "/view.js": ("view.js", "text/javascript; charset=utf-8"),
+    "/label.js": ("label.js", "text/javascript; charset=utf-8"),
     "/view.css": ("view.css", "text/css; charset=utf-8"),
 }
 EVENTS_PATH = "/events"
@@ -36,6 +42,40 @@ _SECURITY_HEADERS = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; object-src 'none'; "
                                "frame-ancestors 'none'",
 }
+
+
+_MAX_POST_BYTES = 64 * 1024
+
+
+@dataclass(frozen=True)
+class Reply:
+    """One HTTP answer of a route."""
+
+    status: HTTPStatus
+    ctype: str
+    body: bytes
+
+    @classmethod
+    def json(cls, status: HTTPStatus, data: Any) -> "Reply":
+        return cls(status, "application/json; charset=utf-8",
+                   json.dumps(data, ensure_ascii=False, allow_nan=False).encode("utf-8"))
+
+
+class Route(Protocol):
+    """Extra paths: each returns None for a path it does not serve; ``post_paths`` are those it
+    takes POSTs on."""
+
+    post_paths: tuple[str, ...]
+
+    def get(self, path: str, query: dict[str, list[str]]) -> Optional[Reply]: ...
+
+    def post(self, path: str, body: bytes) -> Optional[Reply]: ...
+
+
+def _loopback_host(host: str) -> bool:
+    """Whether a Host header names this machine's loopback (``127.0.0.1:5562``, ``localhost``, ``[::1]``)."""
+    name = urlsplit(f"//{host}").hostname or ""
+    return name == "localhost" or is_loopback(name)
 
 
 def static_bytes(name: str) -> bytes:
@@ -50,10 +90,12 @@ class ViewHTTPServer(ThreadingHTTPServer):
     daemon_threads = True
     block_on_close = True  # server_close() joins the request threads (each ends within its timeouts)
 
-    def __init__(self, options: ViewOptions, clients: Clients, connect: Callable[[], Outbox]) -> None:
+    def __init__(self, options: ViewOptions, clients: Clients, connect: Callable[[], Outbox],
+                 routes: Sequence[Route] = ()) -> None:
         self.options = options
         self.clients = clients
         self.connect = connect
+        self.routes = list(routes)
         self.stopping = threading.Event()
         query = f"?token={quote(options.token, safe='')}" if options.token else ""
         self.pages = {path: static_bytes(name).replace(_QUERY_MARK.encode(), query.encode())
@@ -109,12 +151,56 @@ class _Handler(BaseHTTPRequestHandler):
             path = "/" if url.path == "/index.html" else url.path
             self._send(HTTPStatus.OK, STATIC_FILES[path][1], self.server.pages[path])
         else:
+            query = parse_qs(url.query)
+            for route in self.server.routes:
+                reply = route.get(url.path, query)
+                if reply is not None:
+                    self._send(reply.status, reply.ctype, reply.body)
+                    return
             self._plain(HTTPStatus.NOT_FOUND, "not found")
 
     def do_POST(self) -> None:
-        self._plain(HTTPStatus.METHOD_NOT_ALLOWED, "the view is read-only")
+        """A route's POST: JSON only (a cross-site form cannot send it without the browser asking
+        first), from this page's own origin when the browser names one, with the token."""
+        self.close_connection = True  # a refused body is never read: no second request on this socket
+        url = urlsplit(self.path)
+        token = (parse_qs(url.query).get("token") or [None])[0]
+        if not token_ok(self.server.options.token, token):
+            self._plain(HTTPStatus.FORBIDDEN, "forbidden: this view needs its token (?token=...)")
+            return
+        if not any(url.path in r.post_paths for r in self.server.routes):
+            self._plain(HTTPStatus.METHOD_NOT_ALLOWED, "nothing to post here")
+            return
+        origin, host = self.headers.get("Origin"), self.headers.get("Host") or ""
+        if origin is not None and origin != f"http://{host}":
+            self._plain(HTTPStatus.FORBIDDEN, "forbidden: posts come from the view's own page")
+            return
+        if self.server.options.token is None and not _loopback_host(host):  # a DNS-rebound name
+            self._plain(HTTPStatus.FORBIDDEN, "forbidden: a view without a token takes posts for a loopback host only")
+            return
+        ctype = (self.headers.get("Content-Type") or "").split(";")[0].strip().lower()
+        try:
+            length = int(self.headers.get("Content-Length") or "0")
+        except ValueError:
+            length = -1
+        if length < 0 or length > _MAX_POST_BYTES:
+            self._plain(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, "body too large (or no Content-Length)")
+            return
+        if ctype != "application/json":
+            self._plain(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "send application/json")
+            return
+        body = self.rfile.read(length) if length else b""
+        for route in self.server.routes:
+            reply = route.post(url.path, body)
+            if reply is not None:
+                self._send(reply.status, reply.ctype, reply.body)
+                return
+        self._plain(HTTPStatus.METHOD_NOT_ALLOWED, "nothing to post here")
 
-    do_PUT = do_DELETE = do_PATCH = do_POST
+    def do_PUT(self) -> None:
+        self._plain(HTTPStatus.METHOD_NOT_ALLOWED, "the view takes GET and, for labels, POST")
+
+    do_DELETE = do_PATCH = do_PUT
 
     def _headers(self, status: HTTPStatus, ctype: str, length: Optional[int]) -> None:
         self.send_response(status)

@@ -24,6 +24,7 @@ from .clients import ClientCounts, Clients, Outbox
 from .events import (EVENT_FIGURES, EVENT_FRAME, EVENT_HELLO, EVENT_RESET, EVENT_TURN, Figures, frame_data,
                      hello_data, reset_data, turn_data)
 from .http import ViewHTTPServer
+from .labelling import EVENT_LABEL, LabelDesk, LabelRoute, NoDesk
 from .sse import sse_event
 from .state import ViewState
 
@@ -35,10 +36,13 @@ __all__ = ["OperatorView"]
 class OperatorView:
     """The live operator view. ``start()`` binds (port 0: a free one); ``attach()`` tells it how
     to ask the server for its counters and description; the server calls the observer methods
-    and ``close()`` (or the owner does, for a view never given to a server)."""
+    and ``close()`` (or the owner does, for a view never given to a server). ``desk``: where the
+    page's labels of human turns go (default: labelling off, the server does not record)."""
 
-    def __init__(self, options: Optional[ViewOptions] = None) -> None:
+    def __init__(self, options: Optional[ViewOptions] = None, desk: Optional[LabelDesk] = None) -> None:
         self.options = opts = options or ViewOptions()
+        self.desk: LabelDesk = desk if desk is not None else NoDesk(
+            "not recording: labels are kept beside a recording (serve --record DIR)")
         self._state = ViewState()
         self._clients = Clients(opts.max_clients, opts.queue_events)
         self._stats: Callable[[], dict[str, Any]] = dict
@@ -64,7 +68,8 @@ class OperatorView:
     def start(self) -> "OperatorView":
         if self._http is not None:
             raise RuntimeError("view already started")
-        self._http = ViewHTTPServer(self.options, self._clients, self._connect)
+        self._http = ViewHTTPServer(self.options, self._clients, self._connect,
+                                    routes=[LabelRoute(self.desk, self._publish_label)])
         self._threads = [
             threading.Thread(target=self._http.serve_forever, kwargs={"poll_interval": 0.2},
                              name="ugotme-view-http", daemon=True),
@@ -128,7 +133,8 @@ class OperatorView:
     def _connect(self) -> Outbox:
         """A new browser's outbox, opening with hello, the dialogue so far, the last figures and
         frame (raises TooManyClients)."""
-        hello = self._event(EVENT_HELLO, hello_data(self._info(), self.options.max_fps))
+        hello = self._event(EVENT_HELLO, {**hello_data(self._info(), self.options.max_fps),
+                                          "labelling": self.desk.status()})
         with self._lock:
             rest = [e for e in (self._last_figures, self._last_frame) if e is not None]
             return self._clients.open([hello, *self._history, *rest])
@@ -146,6 +152,12 @@ class OperatorView:
                     self._publish_figures(figures)
             except Exception:  # the view must never take the server down; it logs and goes on
                 log.exception("view publisher failed; continuing")
+
+    def _publish_label(self, data: dict[str, Any]) -> None:
+        """A label stored from some page: every open page shows it (a late page reads it in hello)."""
+        event = self._event(EVENT_LABEL, data)
+        with self._lock:
+            self._clients.broadcast(event)
 
     def _publish_dialogue(self) -> None:
         for item in self._state.take_events():

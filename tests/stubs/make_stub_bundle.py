@@ -4,8 +4,10 @@ All six graphs have exactly the manifest's signatures (``graph_signature``) with
 sizes and deterministic weights, so outputs depend on the inputs:
 
 * mtcnn_pnet / rnet / onet: a conv / dense layer whose face probability stays ~1e-4, so the stub
-  detector never finds a face. Real MTCNN graphs can be passed in (``mtcnn_files``) for tests
-  that need real faces.
+  detector never finds a face; with ``bright_faces=True`` the probability is a steep function of
+  the window's mean brightness instead, so bright patches on a dark frame are "faces" (torch-free
+  tests of the face path: ``bright_face_frame``). Real MTCNN graphs can be passed in
+  (``mtcnn_files``) for tests that need real faces.
 * face_encoder: 20x20 average pooling -> dense -> L2 normalisation (N, 512).
 * text_encoder: embedding lookup * attention mask -> tanh (B, T, text_hidden).
 * fusion ("masked" variant, so it does not depend on padding): masked means of the text states
@@ -74,17 +76,40 @@ def _no_face_bias(n: int) -> np.ndarray:
     return b
 
 
-def pnet(rng):
+BRIGHT_GAIN = 40.0  # face logit = gain * (mean of the window in [-1, 1] - BRIGHT_LEVEL)
+BRIGHT_LEVEL = 0.5
+
+
+def _bright_weights(n_in: int, spatial: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Face-probability weights (2, n_in) and bias (2,): class 1's logit rises with the mean input."""
+    w = np.zeros((2, n_in), np.float32)
+    w[1] = BRIGHT_GAIN / n_in
+    return w.reshape(2, *spatial), np.array([0.0, -BRIGHT_GAIN * BRIGHT_LEVEL], np.float32)
+
+
+def bright_face_frame(width: int, height: int, box: tuple[int, int, int, int], seed: int = 0) -> np.ndarray:
+    """A dark BGR frame with one bright textured square (x1, y1, x2, y2): the bright-faces stub
+    detector's face. The texture (seeded) makes each frame's crop, and embedding, its own."""
+    img = np.full((height, width, 3), 10, np.uint8)
+    x1, y1, x2, y2 = box
+    tex = np.random.default_rng(seed).integers(225, 256, (y2 - y1, x2 - x1, 3))
+    img[y1:y2, x1:x2] = tex.astype(np.uint8)
+    return img
+
+
+def pnet(rng, bright: bool = False):
     sig = graph_signature(ROLE_PNET)
-    inits = [_init("wr", _w(rng, 4, 3, 12, 12, scale=0.001)), _init("br", np.zeros(4, np.float32)),
-             _init("wp", _w(rng, 2, 3, 12, 12, scale=0.001)), _init("bp", _no_face_bias(2))]
+    wp, bp = (_bright_weights(3 * 12 * 12, (3, 12, 12)) if bright
+              else (_w(rng, 2, 3, 12, 12, scale=0.001), _no_face_bias(2)))
+    inits = [_init("wr", _w(rng, 4, 3, 12, 12, scale=0.001) * (0 if bright else 1)),
+             _init("br", np.zeros(4, np.float32)), _init("wp", wp), _init("bp", bp)]
     nodes = [helper.make_node("Conv", ["image", "wr", "br"], ["reg"], strides=[2, 2]),
              helper.make_node("Conv", ["image", "wp", "bp"], ["logit"], strides=[2, 2]),
              helper.make_node("Softmax", ["logit"], ["prob"], axis=1)]
     return _model(sig, nodes, inits, "stub_pnet")
 
 
-def dense_net(rng, role: str, size: int):
+def dense_net(rng, role: str, size: int, bright: bool = False):
     sig = graph_signature(role)
     n_in = 3 * size * size
     inits = [_init("shape", np.array([0, -1], np.int64))]
@@ -92,7 +117,13 @@ def dense_net(rng, role: str, size: int):
     for out in sig.outputs:
         k = out.shape[1]
         bias = _no_face_bias(k) if out.name == "prob" else np.zeros(k, np.float32)
-        inits += [_init(f"w_{out.name}", _w(rng, n_in, k, scale=0.0005)), _init(f"b_{out.name}", bias)]
+        w = _w(rng, n_in, k, scale=0.0005)
+        if bright:  # no box regression or landmarks; the probability from the crop's brightness
+            w = np.zeros_like(w)
+            if out.name == "prob":
+                wb, bias = _bright_weights(n_in, (n_in,))
+                w = np.ascontiguousarray(wb.T)
+        inits += [_init(f"w_{out.name}", w), _init(f"b_{out.name}", bias)]
         target = "logit" if out.name == "prob" else out.name
         nodes.append(helper.make_node("Gemm", ["flat", f"w_{out.name}", f"b_{out.name}"], [target]))
     nodes.append(helper.make_node("Softmax", ["logit"], ["prob"], axis=1))
@@ -162,15 +193,16 @@ def tokenizer(path: Path) -> int:
 
 def make_stub_bundle(out_dir: Path, *, padding: str = "exact", max_tokens: int = 64, max_frames: int = 100,
                      mtcnn_files: Optional[dict[str, Path]] = None, seed: int = 0,
-                     bundle_version: str = "0.0.1-stub") -> Path:
+                     bundle_version: str = "0.0.1-stub", bright_faces: bool = False) -> Path:
     """Write the stub bundle into ``out_dir`` (created). ``mtcnn_files``: role -> an ONNX file to
-    copy instead of the stub (real MTCNN graphs). Returns ``out_dir``."""
+    copy instead of the stub (real MTCNN graphs); ``bright_faces``: the stub detector finds bright
+    squares (see the module docstring). Returns ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     vocab_size = tokenizer(out / "tokenizer.json")
-    models_by_role = {ROLE_PNET: pnet(rng), ROLE_RNET: dense_net(rng, ROLE_RNET, 24),
-                      ROLE_ONET: dense_net(rng, ROLE_ONET, 48), ROLE_FACE: face_encoder(rng),
+    models_by_role = {ROLE_PNET: pnet(rng, bright_faces), ROLE_RNET: dense_net(rng, ROLE_RNET, 24, bright_faces),
+                      ROLE_ONET: dense_net(rng, ROLE_ONET, 48, bright_faces), ROLE_FACE: face_encoder(rng),
                       ROLE_TEXT: text_encoder(rng, vocab_size), ROLE_FUSION: fusion(rng)}
     graphs: dict[str, GraphSpec] = {}
     for role in GRAPH_ROLES:
@@ -191,7 +223,8 @@ def make_stub_bundle(out_dir: Path, *, padding: str = "exact", max_tokens: int =
     manifest = Manifest(
         bundle_name="stub", bundle_version=bundle_version, created_utc="1970-01-01T00:00:00Z",
         exporter_versions={"onnx": onnx.__version__}, labels=list(LABELS), graphs=graphs,
-        detector=DetectorConfig(), face=FacePreprocess(max_frames=max_frames), text=text,
+        detector=DetectorConfig(),
+        face=FacePreprocess(max_frames=max_frames, min_size=16 if bright_faces else FacePreprocess.min_size), text=text,
         fusion=FusionConfig(variant="masked", padding=padding, text_tokens=max_tokens,
                             max_frames=max_frames, hidden_size=TEXT_HIDDEN),
         extra_files={"tokenizer.json": sha256_file(out / "tokenizer.json")},

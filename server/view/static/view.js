@@ -1,14 +1,19 @@
 "use strict";
-// The operator view: one EventSource stream (events: hello, frame, turn, reset, figures; fields in
-// docs/PROTOCOL.md). window.ugotmeView counts what was drawn, for people and tests alike.
+// The operator view: one EventSource stream (events: hello, frame, turn, reset, figures, label;
+// fields in docs/PROTOCOL.md). The same page reviews a recorded session (hello's mode "review"):
+// the turns in order, and the selected turn's recorded frames (GET frame?i=N) with the faces it used.
+// window.ugotmeView counts what was drawn, for people and tests alike.
 (() => {
   const $ = (id) => document.getElementById(id);
   const token = new URLSearchParams(location.search).get("token");
   const query = token ? "?token=" + encodeURIComponent(token) : "";
   const view = window.ugotmeView = {
     connected: false, frames: 0, lastSeq: null, boxes: 0, active: false, focus: false,
-    turns: 0, resets: 0, figures: 0, untrained: [],
+    turns: 0, resets: 0, figures: 0, untrained: [], mode: null, review: null,
   };
+  const turnsById = new Map();  // review: turn id -> its turn event (frames, faces used)
+  let shown = { turn: null, at: 0 };  // review: the selected turn and the frame shown of its window
+  const labelling = window.ugotmeLabelling(view, query, (id) => showTurnFrames(id, null));
   const img = $("frame");
   const canvas = $("overlay");
   let pendingVision = null, pendingWhole = null;
@@ -103,6 +108,10 @@
   }
 
   img.addEventListener("load", () => {
+    if (pendingVision && !pendingVision.width) {  // review: the recorded boxes are in the frame's own pixels
+      pendingVision.width = img.naturalWidth;
+      pendingVision.height = img.naturalHeight;
+    }
     drawOverlay(pendingVision, pendingWhole);
     view.frames += 1;
   });
@@ -121,6 +130,40 @@
     }
     $("frame-info").textContent = "frame " + d.seq + " received " + clock(d.received_at) + "; " + faces +
       (d.reencoded ? "; raw frame shown as JPEG" : "");
+  }
+
+  // Review: show frame `at` of the turn's window, with the boxes of the faces the turn used in it.
+  function showTurnFrames(id, at) {
+    const d = turnsById.get(id);
+    if (view.mode !== "review" || !d) return;
+    const frames = d.frames || [];
+    const used = d.result.faces_used || [];
+    if (at === null) {  // a newly selected turn: its first frame with a used face, else its first
+      at = Math.max(0, frames.findIndex((f) => used.some((u) => u.seq === f[1] && u.timestamp === f[2])));
+    }
+    shown = { turn: id, at };
+    if (!frames.length) {
+      $("frame-pos").textContent = "no recorded frame in turn " + id + "'s window";
+      view.review.frame = null;
+      return;
+    }
+    const [i, seq, stamp] = frames[at];
+    const faces = used.filter((u) => u.seq === seq && u.timestamp === stamp);
+    pendingVision = { seq, faces: faces.map((u) => ({ box: u.box, score: u.score })),
+                      active: faces.length ? 0 : null, focus: null };
+    pendingWhole = null;
+    view.lastSeq = seq;
+    view.review.frame = { turn: id, index: i, seq, faces: faces.length };
+    img.src = "frame?i=" + i + (token ? "&token=" + encodeURIComponent(token) : "");
+    $("frame-pos").textContent = "turn " + id + ": frame " + (at + 1) + " / " + frames.length + " (seq " + seq +
+      ", " + (faces.length ? faces.length + " face(s) used" : "no face used") + ")";
+    $("frame-info").textContent = "recorded frame " + seq + ", stamp " + fixed(stamp, 2) + " s";
+  }
+
+  function stepFrame(delta) {
+    const d = turnsById.get(shown.turn);
+    if (!d || !(d.frames || []).length) return;
+    showTurnFrames(shown.turn, Math.min(d.frames.length - 1, Math.max(0, shown.at + delta)));
   }
 
   function bars(labels, probs, chosen) {
@@ -168,7 +211,13 @@
       item.appendChild(notes);
     }
     warnUntrained(r.untrained_components, r.from_robot ? undefined : r.used_faces);
-    $("turns").prepend(item);
+    if (view.mode === "review") {
+      turnsById.set(r.turn_id, d);
+      $("turns").append(item);
+    } else {
+      $("turns").prepend(item);
+    }
+    if (!d.from_robot) labelling.decorate(item, r.turn_id);
     view.turns += 1;
   }
 
@@ -191,23 +240,43 @@
     view.figures += 1;
   }
 
-  const handlers = { frame: onFrame, turn: onTurn, reset: onReset, figures: onFigures };
+  const handlers = { frame: onFrame, turn: onTurn, reset: onReset, figures: onFigures, label: labelling.onLabel };
   const source = new EventSource("events" + query);
   source.addEventListener("hello", (e) => {
     const d = JSON.parse(e.data);
     view.labels = d.labels;
-    $("bundle").textContent = d.server + " \u00b7 bundle " + d.bundle_version + " \u00b7 " + d.mode;
+    view.mode = d.mode;
+    const review = d.mode === "review";
+    view.review = review ? { ...d.review, frame: null } : null;
+    $("bundle").textContent = review
+      ? "review of session " + d.review.session + " \u00b7 " + d.review.turns + " turns, " + d.review.frames +
+        " frames \u00b7 recorded by " + d.server + ", bundle " + d.bundle_version
+      : d.server + " \u00b7 bundle " + d.bundle_version + " \u00b7 " + d.mode;
+    $("figures-box").hidden = review;
+    $("frame-nav").hidden = !review;
+    $("order").textContent = review ? "(in order)" : "(newest first)";
+    if (view.connected) $("conn").textContent = review ? "connected" : "live";
+    if (review) $("frame-info").textContent = "select a turn to see its recorded frames";
     warnUntrained(d.untrained_components);
     $("turns").replaceChildren();  // a reconnect replays the dialogue: start the list afresh
+    turnsById.clear();
     view.turns = 0; view.resets = 0;
+    labelling.onHello(d);
   });
   Object.entries(handlers).forEach(([name, fn]) => {
     source.addEventListener(name, (e) => fn(JSON.parse(e.data)));
   });
   source.onopen = () => {
     view.connected = true;
-    $("conn").textContent = "live"; $("conn").className = "conn on";
+    $("conn").textContent = view.mode === "review" ? "connected" : "live"; $("conn").className = "conn on";
   };
+  $("prev-frame").addEventListener("click", () => stepFrame(-1));
+  $("next-frame").addEventListener("click", () => stepFrame(1));
+  document.addEventListener("keydown", (e) => {
+    if (view.mode !== "review" || e.ctrlKey || e.metaKey || e.altKey) return;
+    if (e.key === "[" || e.key === "ArrowLeft") { stepFrame(-1); e.preventDefault(); }
+    if (e.key === "]" || e.key === "ArrowRight") { stepFrame(1); e.preventDefault(); }
+  });
   source.onerror = () => {
     view.connected = false;
     $("conn").textContent = "reconnecting"; $("conn").className = "conn off";

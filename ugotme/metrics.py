@@ -1,6 +1,7 @@
 """Classification figures as the paper reports them: per-class F1 and support-weighted F1.
 
-numpy only (no torch, no sklearn), so the torch-free evaluation can use it. Conventions follow
+numpy only (no torch, no sklearn), so the torch-free sides use it too: `ugotme eval` through the
+runtime Engine and `ugotme replay` scoring labelled sessions. Conventions follow
 ``sklearn.metrics.f1_score(average="weighted")``: a class with no predictions and no gold examples
 has F1 0 and weight 0; a class with precision + recall = 0 has F1 0.
 """
