@@ -52,7 +52,7 @@ class EngineStats(VisionCounters, SpeculationCounters, TurnCounters, PartialCoun
     frames_refused: int = 0  # push_frame raised FrameDecodeError (oversized, bad raw size, format)
     out_of_order_frames: int = 0
     worker_running: bool = False
-    frames_parked: int = 0  # frames the vision worker parked mid-way (at a checkpoint) for a turn
+    frames_parked: int = 0  # units the vision worker parked mid-way (at a yield point) for a turn
     untrained_components: list[str] = field(default_factory=list)
     graph_precision: dict[str, str] = field(default_factory=dict)  # role -> precision loaded
     int8_fallbacks: list[str] = field(default_factory=list)  # roles whose int8 failed its self-check here

@@ -57,15 +57,13 @@ def answer_source(untrained: Sequence[str], faces: bool, weights: str = "") -> A
 
 
 def engine_answer_source(engine: Any) -> AnswerSource:
-    """The AnswerSource of a runtime Engine: faces are fused where its face encoder is loaded (the
-    Engine leaves it out when its faces would not reach the fusion). An engine that does not say
-    (a test double) is taken as using every component."""
+    """The AnswerSource of an engine (EngineLike): faces are fused where its face encoder is loaded
+    (the Engine leaves it out when its faces would not reach the fusion)."""
     untrained = list(engine.untrained_components)
-    loaded = getattr(engine, "loaded_graphs", None)
-    faces = True if loaded is None else ROLE_FACE in loaded
+    faces = ROLE_FACE in engine.loaded_graphs
     weights = ""
-    manifest = getattr(engine, "manifest", None)
-    if manifest is not None and ROLE_FUSION in getattr(manifest, "graphs", {}):
+    manifest = engine.manifest
+    if manifest is not None and ROLE_FUSION in manifest.graphs:
         spec = manifest.graphs[ROLE_FUSION]
         weights = spec.weights_source if spec.trained else ""
     return answer_source(untrained, faces, weights)

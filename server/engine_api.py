@@ -4,8 +4,9 @@ server (and its tests, with a fake engine) depend on the API, not on the impleme
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Optional, Protocol, Union
+from typing import Any, Callable, Optional, Protocol, Union
 
+from ugotme.runtime.bundle.manifest import Manifest
 from ugotme.runtime.results import TurnResult
 
 Buffer = Union[bytes, bytearray, memoryview]
@@ -28,12 +29,15 @@ class EngineLike(Protocol):
 
     def begin_utterance(self, start: float, person_id: Optional[str] = None) -> None:
         """A human utterance started at ``start`` (a hint; cheap, never blocks on inference).
-        Called from the socket thread. Optional for engines: the server skips it when absent."""
+        Called from the socket thread."""
 
     def on_partial(self, text: str, speaker: Optional[str] = None) -> None:
         """An interim transcript (speculation; returns at once). Called from the socket thread.
-        Optional for engines: the server only acknowledges the partial when absent. Raises
-        TurnError for invalid text."""
+        Raises TurnError for invalid text."""
+
+    def add_vision_listener(self, listener: Callable[[Any], None]) -> None:
+        """Call ``listener`` (on the engine's vision thread; it must only store the value) with
+        each processed frame's vision facts."""
 
     def reset(self) -> None:
         """Start a new dialogue."""
@@ -53,6 +57,16 @@ class EngineLike(Protocol):
     @property
     def int8_fallbacks(self) -> list[str]:
         """Graph roles whose int8 file failed its self-check on this CPU (fp32 runs instead)."""
+        ...
+
+    @property
+    def loaded_graphs(self) -> list[str]:
+        """The graph roles with a session (the face encoder is left out when its faces are unused)."""
+        ...
+
+    @property
+    def manifest(self) -> Optional[Manifest]:
+        """The bundle's manifest (None: an engine without one, e.g. a test double)."""
         ...
 
 

@@ -94,14 +94,12 @@ class NativeHandler:
         if isinstance(msg, P.UtteranceStart):
             # at once, on this thread: the hint must reach the worker while earlier turns infer
             # (the engine only records it)
-            begin = getattr(self._engine, "begin_utterance", None)
-            call = None if begin is None else (lambda: begin(msg.stamp, person_id=msg.person_id))
-            return self._at_once(envelope, msg.id, call, P.UtteranceStarted(msg.id))
+            return self._at_once(envelope, msg.id, lambda: self._engine.begin_utterance(
+                msg.stamp, person_id=msg.person_id), P.UtteranceStarted(msg.id))
         if isinstance(msg, P.TurnPartial):
             # at once, on this thread: the engine only hands it to its speculation thread
-            partial = getattr(self._engine, "on_partial", None)
-            call = None if partial is None else (lambda: partial(msg.text, speaker=msg.speaker))
-            return self._at_once(envelope, msg.id, call, P.PartialReceived(msg.id))
+            return self._at_once(envelope, msg.id, lambda: self._engine.on_partial(msg.text, speaker=msg.speaker),
+                                 P.PartialReceived(msg.id))
         if isinstance(msg, P.Reset):
             fallback = P.Error(P.ERR_INTERNAL, "reset failed", msg.id).to_frames()
             self._worker.submit(envelope, lambda t0, m=msg: self._run_reset(m), fallback, received)
@@ -109,16 +107,15 @@ class NativeHandler:
         raise TypeError(f"no handler for the request type {msg.TYPE!r}")  # REQUEST_TYPES and this disagree
 
     # --- jobs (turn worker thread) --------------------------------------------------------
-    def _at_once(self, envelope: list[bytes], msg_id: int, call: Optional[Callable[[], None]],
+    def _at_once(self, envelope: list[bytes], msg_id: int, call: Callable[[], None],
                  ack: P.Message) -> list[bytes]:
-        """Run a hint's engine call (optional for engines) here and acknowledge it, or answer
-        bad_field when the engine refuses it."""
-        if call is not None:
-            try:
-                call()
-            except TurnError as exc:
-                self._stats.error(P.ERR_BAD_FIELD)
-                return envelope + P.Error(P.ERR_BAD_FIELD, scrub(str(exc)), msg_id).to_frames()
+        """Run a hint's engine call here and acknowledge it, or answer bad_field when the engine
+        refuses it."""
+        try:
+            call()
+        except TurnError as exc:
+            self._stats.error(P.ERR_BAD_FIELD)
+            return envelope + P.Error(P.ERR_BAD_FIELD, scrub(str(exc)), msg_id).to_frames()
         return envelope + ack.to_frames()
 
     def _run_turn(self, msg: P.Turn, received: float) -> list[bytes]:

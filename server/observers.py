@@ -98,10 +98,8 @@ class ObservedEngine:
         self.engine = engine
         self._given: tuple[Observer, ...] = tuple(observers)  # all are closed, dropped ones too
         self._observers: list[Observer] = list(observers)  # replaced, never mutated
-        add = getattr(engine, "add_vision_listener", None)
-        if add is not None:
-            for obs in self._observers:
-                add(self._guarded(obs, "on_vision"))
+        for obs in self._observers:
+            engine.add_vision_listener(self._guarded(obs, "on_vision"))
 
     def _guarded(self, obs: Observer, method: str) -> Any:
         def call(value: object) -> None:
@@ -139,19 +137,15 @@ class ObservedEngine:
         return result
 
     def begin_utterance(self, start: float, person_id: Optional[str] = None) -> None:
-        begin = getattr(self.engine, "begin_utterance", None)
-        if begin is not None:  # optional for engines, as for the server
-            received = time.time()
-            begin(start, person_id)
-            event = UtteranceBegan(start, person_id, received)
-            for obs in self._observers:
-                if hasattr(obs, "on_utterance"):  # optional: the Observer protocol does not require it
-                    self._call(obs, "on_utterance", event)
+        received = time.time()
+        self.engine.begin_utterance(start, person_id)
+        event = UtteranceBegan(start, person_id, received)
+        for obs in self._observers:
+            if hasattr(obs, "on_utterance"):  # optional: the Observer protocol does not require it
+                self._call(obs, "on_utterance", event)
 
     def on_partial(self, text: str, speaker: Optional[str] = None) -> None:
-        partial = getattr(self.engine, "on_partial", None)
-        if partial is not None:  # optional for engines, as for the server
-            partial(text, speaker=speaker)
+        self.engine.on_partial(text, speaker=speaker)
 
     def reset(self) -> None:
         self.engine.reset()
@@ -180,3 +174,14 @@ class ObservedEngine:
     @property
     def int8_fallbacks(self) -> list[str]:
         return list(self.engine.int8_fallbacks)
+
+    @property
+    def loaded_graphs(self) -> list[str]:
+        return list(self.engine.loaded_graphs)
+
+    @property
+    def manifest(self) -> Any:
+        return self.engine.manifest
+
+    def add_vision_listener(self, listener: Any) -> None:
+        self.engine.add_vision_listener(listener)

@@ -11,7 +11,7 @@ from typing import Optional
 
 from ugotme.runtime.errors import FrameDecodeError, TurnError
 from ugotme.runtime.frames.decode import FORMAT_JPEG, decode_frame, normalise_format
-from ugotme.runtime.bundle.manifest import LABELS
+from ugotme.runtime.bundle.manifest import GRAPH_ROLES, LABELS
 from ugotme.runtime.results import StageTimings, TurnResult
 
 KEYWORDS = {"happy": "joy", "great": "joy", "sad": "sadness", "angry": "anger", "wow": "surprise",
@@ -59,6 +59,7 @@ class FakeEngine:
         self.calls: list[Call] = []
         self.frame_threads: set[str] = set()
         self.closed = False
+        self.vision_listeners: list = []
 
     @property
     def bundle_version(self) -> str:
@@ -71,6 +72,17 @@ class FakeEngine:
     @property
     def int8_fallbacks(self) -> list[str]:
         return []
+
+    @property
+    def loaded_graphs(self) -> list[str]:
+        return list(GRAPH_ROLES)
+
+    @property
+    def manifest(self) -> None:
+        return None
+
+    def add_vision_listener(self, listener) -> None:
+        self.vision_listeners.append(listener)
 
     def push_frame(self, data, timestamp: float, seq: int, fmt: str = "jpeg",
                    width: Optional[int] = None, height: Optional[int] = None) -> None:

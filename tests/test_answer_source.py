@@ -36,4 +36,6 @@ def test_the_engine_says_whether_faces_answer_by_what_it_loaded() -> None:
     with_faces = SimpleNamespace(untrained_components=["face_encoder"], manifest=manifest,
                                  loaded_graphs=["face_encoder", "text_encoder", "fusion"])
     assert not engine_answer_source(with_faces).meaningful
-    assert not engine_answer_source(SimpleNamespace(untrained_components=["fusion"])).meaningful  # says nothing
+    untrained_fusion = SimpleNamespace(untrained_components=["fusion"], manifest=None,
+                                       loaded_graphs=["text_encoder", "fusion"])
+    assert not engine_answer_source(untrained_fusion).meaningful

@@ -103,7 +103,8 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 # --- argument mistakes: argparse's error, exit 2, within seconds, nothing loaded or created ------
 
 def _table_cases(bundle: Path, files: dict[str, Path], tmp: Path) -> list[tuple[list[str], str]]:
-    """The argument mistakes of issue 24's table, run as processes."""
+    """The argument mistakes the command line refuses before anything is loaded (README,
+    "Commands"), run as processes."""
     b = str(bundle)
     port = str(free_port())
     script = str(files["script.jsonl"])

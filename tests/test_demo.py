@@ -57,7 +57,9 @@ def test_demo_with_the_real_default_bundle(request: pytest.FixtureRequest) -> No
     except pytest.FixtureLookupError:
         pytest.skip("no default_bundle fixture in conftest.py yet")
     out = io.StringIO()
-    assert run_demo(DemoOptions(bundle=Path(bundle)), out) == 0
+    # the README's demo on the real bundle (real MTCNN on the 1280x720 scene, MiniLM, fusion), its
+    # dialogue at half speed (turns still at least 0.5 s apart; pace changes nothing else)
+    assert run_demo(DemoOptions(bundle=Path(bundle), pace=0.5), out) == 0
     text = out.getvalue()
     _check_output(text, untrained="untrained components" in text)
 

@@ -88,7 +88,8 @@ def test_a_rejected_recipe_falls_through_to_the_next(default_bundle):
     """The default bundle's export is the case: on this encoder the first recipe (every convolution
     int8) fails the real-faces gate (docs/BENCHMARKS.md: cosine 0.9465) and the second is kept. The
     recipes are tried in order and the first kept ends the search, so a kept second recipe means the
-    first was tried, rejected, its file dropped, and the search went on; each recipe's kept-float
+    first was tried, rejected and the search went on (the rejected file's removal:
+    test_vision_export.py::test_keep_or_reject_deletes_a_failing_int8_file). Each recipe's kept-float
     prefixes name nodes of the exported graph (what the quantizer excludes by)."""
     import onnx
 
@@ -97,9 +98,8 @@ def test_a_rejected_recipe_falls_through_to_the_next(default_bundle):
 
     spec = Manifest.load(default_bundle).graphs[ROLE_FACE]
     (first, _, _), (second, _, _) = FACE_INT8_RECIPES[:2]
-    assert spec.int8_status == "kept", spec.int8_status
+    assert spec.int8_status == "kept", spec.int8_status  # its gates: the test above
     assert second in spec.notes and first not in spec.notes, spec.notes
-    assert all(g.passed for g in spec.files["int8"].gates)
     graph = onnx.load(str(default_bundle / spec.files["fp32"].file), load_external_data=False).graph
     names = [n.name for n in graph.node]
     for recipe, prefixes, _ in FACE_INT8_RECIPES:

@@ -311,23 +311,31 @@ class _Yield(Exception):
     pass
 
 
-def test_checkpoint_is_called_between_stages_and_can_stop_the_frame(mtcnn_dir, scenes):
-    det = FaceDetector(*mtcnn_sessions(mtcnn_dir), DetectorConfig())
+def test_the_yield_point_is_asked_between_stages_and_can_stop_the_frame(mtcnn_dir, scenes):
     img = scenes["astronaut"]
-    want = det.detect(img, "RGB")
-    calls = []
-    det.checkpoint = lambda: calls.append(len(calls))
-    assert det.detect(img, "RGB") == want  # the checkpoint changes nothing
+    want = FaceDetector(*mtcnn_sessions(mtcnn_dir), DetectorConfig()).detect(img, "RGB")
     levels = len(pyramid_scales(*img.shape[:2], DetectorConfig()))
-    assert len(calls) == levels + 2  # before each P-Net scale, before R-Net, before O-Net
 
-    def stop_at_rnet():
-        if len(calls) == levels:  # the call before R-Net
-            raise _Yield
-        calls.append(0)
-    calls.clear()
-    det.checkpoint = stop_at_rnet
+    class At:
+        def __init__(self, stop_at: int = -1) -> None:
+            self.calls: list[bool] = []
+            self.stop_at = stop_at
+
+        def pause_here(self, in_encode: bool) -> None:
+            if len(self.calls) == self.stop_at:
+                raise _Yield
+            self.calls.append(in_encode)
+
+        def hurried(self) -> bool:
+            return False
+
+    at = At()
+    det = FaceDetector(*mtcnn_sessions(mtcnn_dir), DetectorConfig(), yield_point=at)
+    assert det.detect(img, "RGB") == want  # the yield point changes nothing
+    assert at.calls == [False] * (levels + 2)  # before each P-Net scale, before R-Net, before O-Net
+    stopper = At(stop_at=levels)  # the call before R-Net
+    det = FaceDetector(*mtcnn_sessions(mtcnn_dir), DetectorConfig(), yield_point=stopper)
     with pytest.raises(_Yield):
         det.detect(img, "RGB")
-    det.checkpoint = lambda: None
+    stopper.stop_at = -1
     assert det.detect(img, "RGB") == want  # a stopped frame leaves nothing behind

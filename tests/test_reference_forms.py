@@ -55,28 +55,56 @@ def _run_child(code: str, *args: str, timeout: int = 600) -> subprocess.Complete
                           capture_output=True, text=True, timeout=timeout)
 
 
-def test_each_form_loads_without_omegaconf(forms):
-    code = """
-        import json
-        try:
-            import omegaconf  # noqa: F401
-            raise SystemExit("omegaconf is importable")
-        except ImportError:
-            pass
-        from ugotme.export.models.checkpoint import load_checkpoint
-        files, text_dir = json.loads(sys.argv[1]), sys.argv[2]
-        out = {}
-        for form, path in files.items():
-            lc = load_checkpoint(path, text_encoder_dir=text_dir)
-            out[form] = {"form": lc.form, "fmt": lc.fmt, "options": lc.options,
-                         "others": lc.info["other_top_level_keys"],
-                         "sum": float(sum(float(v.double().sum()) for v in lc.model.state_dict().values()))}
-        print(json.dumps(out))
-    """
+LOADS_CODE = """
+    import json
+    try:
+        import omegaconf  # noqa: F401
+        raise SystemExit("omegaconf is importable")
+    except ImportError:
+        pass
+    from ugotme.export.models.checkpoint import load_checkpoint
+    files, text_dir, runs = json.loads(sys.argv[1]), sys.argv[2], json.loads(sys.argv[3])
+    out = {}
+    for form, path in files.items():
+        lc = load_checkpoint(path, text_encoder_dir=text_dir)
+        out[form] = {"form": lc.form, "fmt": lc.fmt, "options": lc.options,
+                     "others": lc.info["other_top_level_keys"],
+                     "sum": float(sum(float(v.double().sum()) for v in lc.model.state_dict().values()))}
+    print("loads " + json.dumps(out), flush=True)
+"""
+EXPORT_CODE = """
+    from ugotme.cli import main
+    codes = {form: main(argv) for form, argv in runs.items()}
+    print("exports " + json.dumps({"codes": codes, "omegaconf": sys.modules.get("omegaconf") is not None}))
+"""
+
+
+@pytest.fixture(scope="module")
+def no_omegaconf_child(forms) -> dict:
+    """One fresh interpreter where ``import omegaconf`` fails: it loads each form, then runs
+    `ugotme export` (the README's command) on the training file, whose setting is read from the
+    file (the other forms hold the same weights, checked by the loads; their flag path is checked
+    in test_the_neutral_norm_flag_decides_for_the_forms_that_do_not_record_it). One interpreter
+    for both: each start imports torch and transformers afresh."""
+    root, text_dir = forms["root"], forms["text_dir"]
+    flags: dict[str, list[str]] = {"training file": []}
+    runs = {form: ["export", "--checkpoint", str(forms["files"][form]), "--text-encoder", str(text_dir),
+                   "--meld-dir", str(_meld()), "--out", str(root / f"bundle-{form.replace(' ', '-')}"), *flags[form]]
+            for form in flags}
     files = {k: str(v) for k, v in forms["files"].items()}
-    proc = _run_child(code, json.dumps(files), str(forms["text_dir"]))
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    proc = _run_child(LOADS_CODE + EXPORT_CODE, json.dumps(files), str(text_dir), json.dumps(runs))
+    said = {}
+    for line in proc.stdout.splitlines():
+        word, _, rest = line.partition(" ")
+        if word in ("loads", "exports"):
+            said[word] = json.loads(rest)
+    return {"proc": proc, "runs": runs, **said}
+
+
+def test_each_form_loads_without_omegaconf(no_omegaconf_child):
+    proc = no_omegaconf_child["proc"]
+    assert "loads" in no_omegaconf_child, (proc.returncode, proc.stdout[-2000:], proc.stderr[-3000:])
+    got = no_omegaconf_child["loads"]
     sums = {form: r["sum"] for form, r in got.items()}
     assert len(set(sums.values())) == 1  # the same weights from every form
     assert {form: (r["fmt"], r["form"]) for form, r in got.items()} == {
@@ -99,28 +127,16 @@ def _logits_from_bundle(bundle_dir: Path, ids, tmask, faces, fmask) -> np.ndarra
 
 
 @pytest.mark.slow
-def test_each_form_exports_without_omegaconf_and_matches_the_torch_forward(forms):
+def test_each_form_exports_without_omegaconf_and_matches_the_torch_forward(forms, no_omegaconf_child):
     """`ugotme export` (the README's command) on each form in an interpreter without omegaconf."""
     from ugotme.export.models.reference_preprocess import REFERENCE_TEXT_REPLACEMENTS
     from ugotme.runtime.bundle.manifest import Manifest
     from ugotme.runtime.text.prompt import pad_batch
 
     root, text_dir = forms["root"], forms["text_dir"]
-    # One export: the training file, whose setting is read from the file (the other forms hold the
-    # same weights, test_each_form_loads_without_omegaconf; their flag path is checked below).
-    flags: dict[str, list[str]] = {"training file": []}
-    runs = {form: ["export", "--checkpoint", str(forms["files"][form]), "--text-encoder", str(text_dir),
-                   "--meld-dir", str(_meld()), "--out", str(root / f"bundle-{form.replace(' ', '-')}"), *flags[form]]
-            for form in flags}
-    code = """
-        import json
-        from ugotme.cli import main
-        codes = {form: main(argv) for form, argv in json.loads(sys.argv[1]).items()}
-        print(json.dumps({"codes": codes, "omegaconf": sys.modules.get("omegaconf") is not None}))
-    """
-    proc = _run_child(code, json.dumps(runs))
+    proc, runs = no_omegaconf_child["proc"], no_omegaconf_child["runs"]
     assert proc.returncode == 0, proc.stderr[-3000:]
-    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    result = no_omegaconf_child["exports"]
     assert result == {"codes": {f: 0 for f in runs}, "omegaconf": False}, proc.stderr[-3000:]
     assert "neutral normalisation on: from the checkpoint's train.vfeat_neutral_norm=1" in proc.stderr
 

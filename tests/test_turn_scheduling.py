@@ -20,7 +20,6 @@ from ugotme.runtime.engine import Engine, EngineOptions
 from ugotme.runtime.options import faces_fused
 from ugotme.runtime.scheduling.scheduler import Phase
 from ugotme.runtime.vision.face_encoder import FaceEncoder
-from ugotme.runtime.vision.mtcnn import FaceDetector, pyramid_scales
 from vision_scenes import speaker_scene
 
 FPS = 25.0
@@ -52,16 +51,9 @@ class Recorder:
         return False
 
 
-def test_detector_and_encoder_yield_between_stages(default_bundle):
+def test_the_encoder_yields_before_each_batch(default_bundle):
+    """(The detector's yield points: tests/test_mtcnn_runtime.py.)"""
     bundle = open_bundle(default_bundle)
-    at = Recorder()
-    det = FaceDetector.from_bundle(bundle, yield_point=at)
-    img, _ = speaker_scene()
-    small = cv2.resize(img, (640, 360), interpolation=cv2.INTER_AREA)
-    faces = det.detect(small[:, :, ::-1], "BGR")
-    assert faces  # the astronaut is found, so R-Net and O-Net ran
-    levels = len(pyramid_scales(360, 640, bundle.manifest.detector))
-    assert at.calls == [False] * (levels + 2)  # each P-Net scale, before R-Net, before O-Net
     enc_at = Recorder()
     enc = FaceEncoder(bundle.sessions[ROLE_FACE], bundle.manifest.graphs[ROLE_FACE], max_batch=4, yield_point=enc_at)
     out = enc.encode(np.zeros((9, *enc.face_shape), np.float32))

@@ -12,8 +12,8 @@ log = logging.getLogger(__name__)
 
 
 # onnxruntime session-time fusions left off: its SkipLayerNormalization CPU kernel is slower than the
-# Add + LayerNormalization it replaces (docs/BENCHMARKS.md, "fourth round"); the exporter leaves that
-# fusion out of its offline pass for the same reason.
+# Add + LayerNormalization it replaces (docs/BENCHMARKS.md, Intel Xeon, "Per-stage latencies against
+# PyTorch eager"); the exporter leaves that fusion out of its offline pass for the same reason.
 SLOW_FUSIONS: tuple[str, ...] = ("SkipLayerNormFusion",)
 
 
