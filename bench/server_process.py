@@ -46,12 +46,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                                            use_faces=args.use_faces))
     server_options = ServerOptions(host="127.0.0.1", frame_port=0, turn_port=0)
     observers = []
+    recording = None
     if args.record is not None:
         from ugotme.server.recorder import RecordOptions, recorder_for
 
-        observers.append(recorder_for(engine, args.bundle, RecordOptions(args.record, frames=args.record_frames),
-                                      server_options))
-    server = Server(engine, server_options, observers=observers).start()
+        recorder = recorder_for(engine, args.bundle, RecordOptions(args.record, frames=args.record_frames),
+                                server_options)
+        observers.append(recorder)
+        recording = recorder.stats
+    server = Server(engine, server_options, observers=observers, recording=recording).start()
     try:
         threads = {t.name: t.native_id for t in threading.enumerate() if t.native_id is not None}
         print(json.dumps({"frame_port": server.frame_port, "turn_port": server.turn_port,

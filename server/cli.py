@@ -189,14 +189,16 @@ def _serve(args: argparse.Namespace) -> int:
     record_root_existed = opts.record is not None and Path(opts.record.root).exists()
     try:
         desk = None
+        recording = None
         if opts.record is not None:
             recorder = _recorder(opts, engine)
             observers.append(recorder)
+            recording = recorder.stats
             desk = _label_desk(recorder, engine)
         view = OperatorView(opts.view, desk).start() if opts.view is not None else None
         if view is not None:
             observers.append(view)
-        server = Server(engine, opts.server, observers=observers)
+        server = Server(engine, opts.server, observers=observers, recording=recording)
         if view is not None:
             view.attach(stats=server.snapshot, info=server.info)
         server.start()

@@ -85,10 +85,10 @@ class Observer(Protocol):
 
     def on_reset(self, reset: DialogueReset) -> None: ...
 
-    def close(self) -> None:
-        """The server stopped: finish the queued work (called once, after the last event).
+    def on_utterance(self, hint: UtteranceBegan) -> None: ...
 
-        Optional, not part of the protocol: ``on_utterance(UtteranceBegan)``, called when defined."""
+    def close(self) -> None:
+        """The server stopped: finish the queued work (called once, after the last event)."""
 
 
 class ObservedEngine:
@@ -140,9 +140,7 @@ class ObservedEngine:
         received = time.time()
         self.engine.begin_utterance(start, person_id)
         event = UtteranceBegan(start, person_id, received)
-        for obs in self._observers:
-            if hasattr(obs, "on_utterance"):  # optional: the Observer protocol does not require it
-                self._call(obs, "on_utterance", event)
+        self._tell("on_utterance", event)
 
     def on_partial(self, text: str, speaker: Optional[str] = None) -> None:
         self.engine.on_partial(text, speaker=speaker)

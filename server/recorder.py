@@ -159,7 +159,6 @@ class SessionRecorder:
                 "session": writer.path.name if writer is not None else None,
                 "frames_capped": self.frames_capped, "max_bytes": self.options.max_bytes, **self._counts}
 
-    recording_stats = stats  # what the Server reports in stats_result.recording
 
     # --- the writer thread ------------------------------------------------------------------
     def _loop(self) -> None:

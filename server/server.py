@@ -79,7 +79,9 @@ class Server:
     """
 
     def __init__(self, engine: EngineLike, options: Optional[ServerOptions] = None,
-                 observers: Sequence[Observer] = ()) -> None:
+                 observers: Sequence[Observer] = (), recording: Optional[Callable[[], dict]] = None) -> None:
+        """recording: the recorder's counters (``SessionRecorder.stats``), reported in
+        stats_result.recording."""
         self._observed = ObservedEngine(engine, observers) if observers else None
         self.engine: EngineLike = self._observed or engine
         self.options = options or ServerOptions()
@@ -89,10 +91,8 @@ class Server:
             raise ValueError(f"compat_clock {self.options.compat_clock!r} not in {CLOCKS}")
         self._mode: Mode = MODES[self.options.compat]
         self.stats = ServerStats()
-        for obs in observers:  # an observer with counters of its own (the recorder) reports them
-            report = getattr(obs, "recording_stats", None)
-            if report is not None:
-                self.stats.report_recording(report)
+        if recording is not None:
+            self.stats.report_recording(recording)
         self.frame_port: Optional[int] = None
         self.turn_port: Optional[int] = None
         self._context: Optional[zmq.Context] = None

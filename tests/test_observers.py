@@ -43,6 +43,9 @@ class Collector:
     def on_reset(self, reset: DialogueReset) -> None:
         self._keep("reset", reset)
 
+    def on_utterance(self, hint: object) -> None:
+        self._keep("utterance", hint)
+
     def close(self) -> None:
         self.closed += 1
 

@@ -64,7 +64,8 @@ def test_a_served_session_is_recorded_privately_with_the_turns_frames_only(
     root = tmp_path / "rec"
     with Engine.from_bundle(stub_bundle, EngineOptions.of(seed=0)) as engine:
         rec = SessionRecorder(RecordOptions(root, frames="turns"), {"server": "test"}, BUNDLE)
-        srv = Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20), observers=[rec]).start()
+        srv = Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20), observers=[rec],
+                     recording=rec.stats).start()
         link = link_to(srv)
         try:
             for i, data in enumerate(jpegs):  # stamps 10.00 .. 10.28
@@ -259,6 +260,9 @@ class _NoHints:
     def on_reset(self, reset: DialogueReset) -> None:
         pass
 
+    def on_utterance(self, hint: object) -> None:
+        pass
+
     def close(self) -> None:
         pass
 
@@ -270,7 +274,8 @@ def test_utterance_hints_are_recorded_for_observers_that_want_them(tmp_path: Pat
     other = _NoHints()
     with Engine.from_bundle(stub_bundle) as engine:
         rec = SessionRecorder(RecordOptions(tmp_path, frames="all"), {}, BUNDLE)
-        srv = Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20), observers=[other, rec]).start()
+        srv = Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20), observers=[other, rec],
+                     recording=rec.stats).start()
         link = link_to(srv)
         try:
             link.utterance_start(5.0, person_id="ann")

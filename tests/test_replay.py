@@ -56,7 +56,8 @@ def recording(tmp_path_factory: pytest.TempPathFactory, bundles: tuple[Path, Pat
         rec = SessionRecorder(RecordOptions(root, frames="all"),
                               {"server": "test", "engine_options": engine_options_record(options.to_flat())},
                               bundle_identity(bundle, m.bundle_name, m.bundle_version))
-        srv = Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20), observers=[rec]).start()
+        srv = Server(engine, ServerOptions(frame_port=0, turn_port=0, poll_ms=20), observers=[rec],
+                     recording=rec.stats).start()
         link = link_to(srv, timeout_s=60.0)
         try:
             n = 0

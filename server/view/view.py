@@ -18,7 +18,7 @@ from urllib.parse import quote
 
 from ugotme.runtime.vision.events import FrameVision
 
-from ..observers import DialogueReset, FrameReceived, TurnAnswered
+from ..observers import DialogueReset, FrameReceived, TurnAnswered, UtteranceBegan
 from .access import ViewOptions
 from .clients import ClientCounts, Clients, Outbox
 from .events import (EVENT_FIGURES, EVENT_FRAME, EVENT_HELLO, EVENT_RESET, EVENT_TURN, Figures, frame_data,
@@ -108,6 +108,9 @@ class OperatorView:
 
     def on_reset(self, reset: DialogueReset) -> None:
         self._state.add_event(reset)
+
+    def on_utterance(self, hint: UtteranceBegan) -> None:
+        """Utterance hints are not shown on the page."""
 
     def close(self, timeout: float = 5.0) -> None:
         """Stop publishing, end every browser's stream, stop listening; joins the view's threads."""
