@@ -168,19 +168,9 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                         "window frame detected whole at its turn (no real-time bounds)")
     p.add_argument("--precision", choices=("auto", "fp32", "int8"),
                    help="override the recorded precision (default: as recorded)")
-    p.add_argument("--ray", metavar="ADDRESS",
-                   help="spread the sessions over Ray actors (the cluster extra): 'auto' starts a local "
-                        "Ray runtime on this machine's cores, any other value joins that cluster "
-                        "(ugotme installed on every node); the answers equal the in-process run's. "
-                        "Starting Ray and its actors costs seconds: worth it for many sessions")
-    p.add_argument("--actors", type=cli_args.positive_int,
-                   help="with --ray: how many actors (default: one per CPU of the cluster)")
+    cli_args.add_ray_options(p, "the sessions", "ugotme installed on every node; the answers equal the "
+                             "in-process run's. Starting Ray and its actors costs seconds: worth it for many "
+                             "sessions")
     p.add_argument("--max-retries", type=cli_args.non_negative_int, default=2,
                    help="with --ray: times a session is given again after the worker replaying it died")
     p.set_defaults(func=_replay)
-    cli_args.add_check(p, _ray_only)
-
-
-def _ray_only(args: argparse.Namespace) -> None:
-    if args.actors is not None and args.ray is None:
-        raise cli_args.UsageError("--actors", "only means something with --ray")

@@ -268,3 +268,19 @@ def distinct_ports(ports: Sequence[tuple[str, Optional[int]]]) -> None:
         if value in seen:
             raise UsageError(flag, f"port {value} is also {seen[value]}'s; give each socket its own port")
         seen[value] = flag
+
+
+def add_ray_options(parser: argparse.ArgumentParser, work: str, ray_help: str) -> None:
+    """``--ray ADDRESS`` and ``--actors N`` (the cluster extra), with the check that --actors needs
+    --ray; ``work``: what is spread over the actors (e.g. "the sessions")."""
+    parser.add_argument("--ray", metavar="ADDRESS",
+                        help=f"spread {work} over Ray actors (the cluster extra): 'auto' starts a local Ray "
+                             f"runtime on this machine's cores, any other value joins that cluster; {ray_help}")
+    parser.add_argument("--actors", type=positive_int,
+                        help="with --ray: how many actors (default: one per CPU of the cluster)")
+    add_check(parser, _actors_need_ray)
+
+
+def _actors_need_ray(args: argparse.Namespace) -> None:
+    if args.actors is not None and args.ray is None:
+        raise UsageError("--actors", "only means something with --ray")

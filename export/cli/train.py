@@ -193,19 +193,9 @@ def _register_eval(sub: argparse._SubParsersAction) -> None:
                    help="score only the first N dialogues (0: all)")
     p.add_argument("--threads", type=cli_args.positive_int, default=1, help="onnxruntime intra-op threads per graph")
     p.add_argument("--json", type=cli_args.writable_file, default=None, help="write the figures as JSON")
-    p.add_argument("--ray", metavar="ADDRESS",
-                   help="spread the dialogues over Ray actors (the cluster extra): 'auto' starts a local "
-                        "Ray runtime, any other value joins that cluster; the figures equal the in-process "
-                        "run's. Starting Ray and one engine per actor costs seconds")
-    p.add_argument("--actors", type=cli_args.positive_int,
-                   help="with --ray: how many actors (default: one per CPU of the cluster)")
+    cli_args.add_ray_options(p, "the dialogues", "the figures equal the in-process run's. Starting Ray and "
+                             "one engine per actor costs seconds")
     p.set_defaults(func=_run_eval)
-    cli_args.add_check(p, _actors_need_ray)
-
-
-def _actors_need_ray(args: argparse.Namespace) -> None:
-    if args.actors is not None and args.ray is None:
-        raise cli_args.UsageError("--actors", "only means something with --ray")
 
 
 def _run_eval(args: argparse.Namespace) -> int:
