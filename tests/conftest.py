@@ -40,9 +40,10 @@ def mtcnn_graphs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     Needs torch (skips without the export extra). ``vision_scenes.mtcnn_dir`` hands it to modules."""
     pytest.importorskip("torch")
     from ugotme.export.graphs.vision import export_mtcnn
+    from ugotme.runtime.bundle.manifest import ROLE_ONET, ROLE_PNET, ROLE_RNET
 
     out = tmp_path_factory.mktemp("mtcnn")
     specs = export_mtcnn(out)
-    for spec in specs.values():
-        assert (out / spec.files["fp32"].file).is_file()
+    for role in (ROLE_PNET, ROLE_RNET, ROLE_ONET):
+        assert (out / specs[role].files["fp32"].file).is_file()
     return out

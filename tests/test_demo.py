@@ -39,7 +39,8 @@ def test_demo_with_the_fake_engine() -> None:
 @pytest.mark.timeout(120)
 def test_demo_compat_wire_with_the_fake_engine() -> None:
     out = io.StringIO()
-    assert run_demo(DemoOptions(compat=True, width=640, height=360, pace=0.4), out,
+    # pace only shortens the gaps: the robot plays each turn after the reply to the one before
+    assert run_demo(DemoOptions(compat=True, width=640, height=360, pace=0.2), out,
                     engine_factory=lambda _: FakeEngine()) == 0
     assert out.getvalue().count("-> play Chat Expressions.dir/") == HUMAN_TURNS
 
@@ -72,7 +73,7 @@ def test_demo_through_the_real_engine_on_a_stub_bundle(tmp_path: Path) -> None:
 
     bundle = make_stub_bundle(tmp_path / "stub")
     out = io.StringIO()
-    assert run_demo(DemoOptions(bundle=bundle, width=640, height=360, fps=10, pace=0.5), out) == 0
+    assert run_demo(DemoOptions(bundle=bundle, width=640, height=360, fps=10, pace=0.25), out) == 0
     _check_output(out.getvalue(), untrained=True)
 
 

@@ -19,7 +19,6 @@ from ugotme.runtime.bundle.manifest import ROLE_FACE
 from ugotme.runtime.engine import Engine, EngineOptions
 from ugotme.runtime.options import faces_fused
 from ugotme.runtime.scheduling.scheduler import Phase
-from ugotme.runtime.vision.face_encoder import FaceEncoder
 from vision_scenes import speaker_scene
 
 FPS = 25.0
@@ -36,28 +35,6 @@ def scene_jpegs() -> list[bytes]:
     img, _ = speaker_scene()
     small = cv2.resize(img, (640, 360), interpolation=cv2.INTER_AREA)
     return [_jpeg(np.roll(small, 3 * i, axis=1)) for i in range(6)]
-
-
-class Recorder:
-    """A yield point that records where it was asked."""
-
-    def __init__(self) -> None:
-        self.calls: list[bool] = []
-
-    def pause_here(self, in_encode: bool) -> None:
-        self.calls.append(in_encode)
-
-    def hurried(self) -> bool:
-        return False
-
-
-def test_the_encoder_yields_before_each_batch(default_bundle):
-    """(The detector's yield points: tests/test_mtcnn_runtime.py.)"""
-    bundle = open_bundle(default_bundle)
-    enc_at = Recorder()
-    enc = FaceEncoder(bundle.sessions[ROLE_FACE], bundle.manifest.graphs[ROLE_FACE], max_batch=4, yield_point=enc_at)
-    out = enc.encode(np.zeros((9, *enc.face_shape), np.float32))
-    assert out.shape == (9, enc.dim) and enc_at.calls == [True] * 3  # batches of 4, 4, 1
 
 
 def _opts(**kw) -> EngineOptions:

@@ -1,5 +1,6 @@
 """Vision graph export: MTCNN and face encoder ONNX files with the manifest's signatures, parity
-gates on random and real inputs, and gated static int8 variants."""
+gates on random and real inputs, and gated static int8 variants. The MTCNN checks read the session's
+default bundle (its MTCNN graphs are this export, int8 included); the face encoder is exported here."""
 
 from __future__ import annotations
 
