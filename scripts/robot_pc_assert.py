@@ -28,7 +28,8 @@ log = logging.getLogger("robot_pc_assert")
 RUNTIME_DISTS = ("numpy", "onnxruntime", "opencv-python-headless", "tokenizers", "pyzmq")
 LABELS = {"neutral", "surprise", "fear", "sadness", "joy", "disgust", "anger"}
 WHEEL_MUST_HOLD = (
-    "ugotme/cli.py", "ugotme/runtime/engine.py", "ugotme/runtime/text.py", "ugotme/runtime/tokenizer_file.py",
+    "ugotme/cli.py", "ugotme/runtime/engine.py", "ugotme/runtime/text/prompt.py",
+    "ugotme/runtime/text/tokenizer_file.py", "ugotme/runtime/scheduling/scheduler.py",
     "ugotme/server/server.py", "ugotme/server/view/static/index.html", "ugotme/robot_client/cli.py",
     "ugotme/wire/protocol.py", "ugotme/deploy/ugotme.service", "ugotme/deploy/ugotme.env",
 )
