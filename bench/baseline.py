@@ -2,13 +2,13 @@
 reference server runs them -- everything at the end of the turn.
 
 Per turn (``TorchBaseline.end_of_turn``): decode every buffered JPEG frame of the utterance (up to
-``max_frames``), detect faces with the facenet-style eager MTCNN (``export.mtcnn_torch.TorchMTCNN``),
+``max_frames``), detect faces with the facenet-style eager MTCNN (``export.models.mtcnn_torch.TorchMTCNN``),
 keep the most confident face (the reference's choice), crop it and area-resize to 160x160, scale
 to [-1, 1), subtract the first face (neutral normalisation), then the torch VL2E forward on the
 text padded to ``text_max_tokens`` (256) and the faces padded to ``max_frames`` (100) slots:
 InceptionResnetV1 on the real frames, the RoBERTa/MiniLM text encoder, the fusion head.
 
-The torch model is rebuilt as the exporter built the bundle (``export.bundle_writer``'s default
+The torch model is rebuilt as the exporter built the bundle (``export.graphs.bundle_writer``'s default
 and paper-size sources: real MiniLM / seeded RoBERTa-large-shaped text encoder, seeded fusion),
 and the face encoder's weights are copied from the bundle's own fp32 graph (the exporter
 re-estimates a random InceptionResnetV1's BatchNorm statistics on real faces, which rebuilding the

@@ -153,7 +153,7 @@ class OrtStages:
             nxt = _cycle(frames)
             yield latency_row(f"jpeg_decode {name}", "stage", time_calls(lambda: decode_frame(nxt(), "jpeg"),
                                                                           plan.scaled(3)),
-                              self.label, "cv2.imdecode via runtime.jpeg.decode_frame")
+                              self.label, "cv2.imdecode via runtime.frames.decode.decode_frame")
         det = self.detector("fp32")
         for name, images in inputs.images_bgr.items():
             nxt = _cycle(images)

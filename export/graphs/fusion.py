@@ -135,7 +135,7 @@ def export_fusion(vl2e: VL2E, bundle_dir: Path, *, padding: str, int8: bool = Fa
                   trained: bool = False, weights_source: str = "") -> tuple[GraphSpec, FusionConfig]:
     """Export the head of ``vl2e`` to ``bundle_dir/fusion.onnx`` and gate it.
 
-    ``real_rows``: token-id rows (unpadded, from ``runtime.text.build_input_ids``) of real MELD
+    ``real_rows``: token-id rows (unpadded, from ``runtime.text.prompt.build_input_ids``) of real MELD
     turns; with ``text_file`` (the exported text encoder) they give the real-text-state gates, the
     dynamic-vs-exact agreement gate and the int8 gate.
     """

@@ -1,6 +1,6 @@
 """Does every pad position of a row get one text-encoder state? Measured at export, per kept precision.
 
-The runtime's shortcut (``runtime.text_encoder``: a padded row runs as its real tokens plus one pad)
+The runtime's shortcut (``runtime.text.encoder``: a padded row runs as its real tokens plus one pad)
 is declared in ``TextConfig.pad_states`` only when it reproduces the padded run on real prompts here.
 """
 

@@ -29,7 +29,7 @@ def attach_self_check(spec: GraphSpec, bundle_dir: Path, feeds: dict[str, np.nda
     """Give ``spec``'s kept int8 file a self-check on ``feeds`` (a small sample of its gate inputs).
 
     ``gates``: (name, metric, threshold) of the export gates it repeats, metrics of
-    ``runtime.self_check.METRICS``. Their values are measured here, on the exporting CPU, with the
+    ``runtime.bundle.self_check.METRICS``. Their values are measured here, on the exporting CPU, with the
     runtime's own metric code. Raises KeyError when ``spec`` kept no int8 file.
     """
     bundle_dir = Path(bundle_dir)

@@ -6,7 +6,7 @@ inside the wrapper. RoBERTa derives its position ids from input_ids (padding_idx
 non-pad tokens, so real tokens start at 2 and pads sit at position padding_idx); that arithmetic is
 traced into the graph, and the gates below run with padding (right and left) to prove it survives.
 The fused int8 graph turns the mask into a count of real keys from the left, so it takes right
-padding only (what ``runtime.text.pad_batch`` makes; ``runtime.text_encoder`` refuses other rows).
+padding only (what ``runtime.text.prompt.pad_batch`` makes; ``runtime.text.encoder`` refuses other rows).
 
 int8: onnxruntime's transformer optimizer fuses attention and GELU, then dynamic per-channel
 int8 (QInt8 weights). The int8 file is kept only if it passes its gate against fp32 on real MELD

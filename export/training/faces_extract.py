@@ -1,8 +1,8 @@
 """Per-utterance face sequences for training, from MELD-style clips, with the runtime's own pieces.
 
 Torch-free. For each clip ``dia{D}_utt{U}.mp4`` the frames are read in order (every ``stride``-th),
-faces are found by the runtime's MTCNN (``runtime.mtcnn.FaceDetector`` over the bundle's graphs),
-the active speaker is kept by the runtime's rule (``runtime.active_speaker.SpeakerTrack``: the
+faces are found by the runtime's MTCNN (``runtime.vision.mtcnn.FaceDetector`` over the bundle's graphs),
+the active speaker is kept by the runtime's rule (``runtime.vision.active_speaker.SpeakerTrack``: the
 centred confident face, then followed by overlap, so one utterance's sequence is one person), and
 the face is cropped by the runtime's ``FacePreprocessor`` (box from the full frame, resized to the
 manifest's crop size). The first ``max_frames`` such faces are stored as ``<clip>.npz``::

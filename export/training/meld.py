@@ -43,7 +43,7 @@ class Utterance:
     utterance_id: int
     speaker: str
     text: str
-    label: int  # index into runtime.manifest.LABELS
+    label: int  # index into runtime.bundle.manifest.LABELS
     start: str = ""  # "HH:MM:SS,mmm" as in the csv
     end: str = ""
 

@@ -167,11 +167,11 @@ class SelfCheck:
 
 @dataclass
 class CpuRecord:
-    """The CPU a bundle's gates ran on (``runtime.cpu.CpuInfo.record``)."""
+    """The CPU a bundle's gates ran on (``runtime.bundle.cpu.CpuInfo.record``)."""
 
     model: str
-    int8_kernel: str  # runtime.cpu.Int8Kernel value, e.g. "avx512_vnni", "avx2"
-    flags: list[str] = field(default_factory=list)  # the ISA flags of runtime.cpu.ISA_FLAGS it has
+    int8_kernel: str  # runtime.bundle.cpu.Int8Kernel value, e.g. "avx512_vnni", "avx2"
+    flags: list[str] = field(default_factory=list)  # the ISA flags of runtime.bundle.cpu.ISA_FLAGS it has
     cores: int = 0
 
 
@@ -285,7 +285,7 @@ class TextConfig:
     context_turns: int = 8
     pad_states: str = PAD_STATES_POSITIONAL  # PAD_STATES; older bundles: not measured
     # Applied in order to every turn's text before the prompt is built (training, eval and runtime
-    # alike: runtime.text.build_input_ids); [] = the text as given. Reference exports record the
+    # alike: runtime.text.prompt.build_input_ids); [] = the text as given. Reference exports record the
     # paper's data code (export/models/reference_preprocess.py), our checkpoints what their training used.
     text_replacements: list[tuple[str, str]] = field(default_factory=list)
     training_prompt: PromptTemplate = field(default_factory=lambda: PromptTemplate(
