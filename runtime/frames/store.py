@@ -4,8 +4,8 @@ face crop and its embedding with the key of the neutral face it was encoded agai
 ``FrameStore`` spans exactly the ring's time (one entry per slot, tagged with the ring index that
 wrote it). Storage is preallocated (``np.zeros``: pages are committed only when used). Crops are
 kept in the bundle's channel order, and none at all when nothing is encoded (``encode=False``:
-faces are detected, tracked and counted only). Not thread-safe: the vision worker's pause lock
-and the scheduler serialise its users.
+faces are detected, tracked and counted only). Not thread-safe: the scheduler serialises its users
+(the worker inside a unit, or a turn it granted the store).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Streaming ASR hands over partial transcripts (``Engine.on_partial``). ``TextSpec
 newest one (a newer partial supersedes one not yet started and cancels the run for an older one:
 only the newest can still become the final text) and encodes its prompt, with the
 dialogue context as it is then, on its own thread with a one-thread text-encoder session, so the
-vision worker keeps the other core. At most one run is in flight. When the turn arrives the Engine
+vision worker keeps the other core. At most one run is in flight. When the turn arrives the turn runner
 ``claim``s the encoding of the turn's exact prompt: it is reused only when the token ids and mask
 are identical (a changed context or text simply misses); a run in flight for another prompt is
 cancelled (``RunOptions.terminate``), so a wrong partial costs nothing but CPU. When the turn's

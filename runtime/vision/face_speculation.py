@@ -65,7 +65,7 @@ class SpeculationCounters:
 
 class FaceSpeculation:
     """The worker's running track, anchor and queue of crops to encode (see the module docstring).
-    Not thread-safe: used under the vision worker's pause lock."""
+    Not thread-safe: written by the worker only; a turn the scheduler granted the store reads it."""
 
     def __init__(self, store: FrameStore, focus_every: int = 0, speculate_limit: Optional[int] = None,
                  refine: bool = False) -> None:
