@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from typing import Optional
 
@@ -103,8 +104,6 @@ def assemble(bundle: Bundle, options: EngineOptions, probe: Probe = no_probe) ->
 
 def warm_up(parts: EngineParts) -> float:
     """(Start-up.) One run of each session the turns use, at its largest shapes; returns the ms."""
-    import time
-
     t0 = time.perf_counter()
     emb = np.zeros((parts.max_frames, parts.store.dim), np.float32)
     if parts.faces_fused and parts.encoder is not None:

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from typing import Callable, Iterator, Optional
 
 from ugotme.runtime.scheduling.probe import Probe, no_probe
-from ugotme.runtime.vision.yield_point import YieldPoint
 
 log = logging.getLogger(__name__)
 
@@ -172,10 +171,6 @@ class Scheduler:
         """(The encoder.) The worker's batch is what a turn waits for: split it over both cores."""
         return self._phase is Phase.FINISHING and threading.get_ident() == self._worker
 
-    def yield_point(self) -> YieldPoint:
-        """The yield point to give the detector and the encoder at construction."""
-        return self
-
     def stop(self) -> None:
         """Wake and release the worker for good (Engine.close)."""
         with self._cond:
@@ -242,7 +237,6 @@ class TurnHold:
 
     def __init__(self, scheduler: Scheduler) -> None:
         self._scheduler = scheduler
-        self.grant: Optional[StoreGrant] = None  # the last store access granted
 
     def encode_queued(self) -> None:
         """The turn runs its text encoder now and will fuse faces: the worker encodes the crops it
@@ -252,5 +246,4 @@ class TurnHold:
     def store(self, access: Access) -> StoreGrant:
         """Wait until the store may be used as ``access`` says (see Access); a second call may
         widen the access (READ_ENCODE, then OWN)."""
-        self.grant = self._scheduler._store(access)
-        return self.grant
+        return self._scheduler._store(access)

@@ -89,7 +89,7 @@ class DialogueState:
     # --- changes --------------------------------------------------------------------------
     def begin_utterance(self, hint: UtteranceHint) -> None:
         """An explicit hint replaces the previous one; the worker re-anchors before its next unit."""
-        self._change(lambda: self._set_hint(hint, explicit=True))
+        self._change(lambda: self._post_hint(hint))
 
     def partial_seen(self) -> None:
         """A partial transcript came: the worker encodes each crop as it comes until the turn ends."""
@@ -127,10 +127,6 @@ class DialogueState:
         with self._lock:
             return self._neutral.get(person_id) if person_id is not None else None
 
-    def has_neutral(self, person_id: str) -> bool:
-        with self._lock:
-            return person_id in self._neutral
-
     def match(self, start: float, person_id: Optional[str]) -> HintMatch:
         """The turn's start snapped to the latest hint when within the tolerance (and the hint's
         person when the turn names none)."""
@@ -148,10 +144,9 @@ class DialogueState:
             self._version += 1
         self._on_change()
 
-    def _set_hint(self, hint: UtteranceHint, explicit: bool) -> None:
+    def _post_hint(self, hint: UtteranceHint) -> None:
         self._hint = hint
-        if explicit:
-            self._counters.utterance_hints += 1
+        self._counters.utterance_hints += int(hint.explicit)
 
     def _near(self) -> None:
         self._turn_near = True

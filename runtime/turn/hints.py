@@ -8,7 +8,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Container, Optional
+from typing import Optional
 
 from ugotme.runtime.notes import Note, NoteCode
 
@@ -43,12 +43,13 @@ class HintMatch:
         """The turn matched the previous turn's end."""
         return self.hint is not None and not self.hint.explicit
 
-    def notes(self, asked_start: float, registered: Container[str]) -> list[Note]:
-        """Notes on the match: the start moved, and a named person without a neutral face."""
+    def notes(self, asked_start: float, neutral_registered: bool) -> list[Note]:
+        """Notes on the match: the start moved, and a named person without a neutral face
+        (``neutral_registered``: the matched person has one)."""
         notes = []
         if self.hint is not None and asked_start != self.start:
             code = NoteCode.START_MOVED_TO_HINT if self.hinted else NoteCode.START_MOVED_TO_PREVIOUS_END
             notes.append(Note(code, {"ms": (asked_start - self.start) * 1e3}))
-        if self.person_id is not None and self.person_id not in registered:
+        if self.person_id is not None and not neutral_registered:
             notes.append(Note(NoteCode.NO_NEUTRAL_FOR_PERSON, {"person_id": self.person_id}))
         return notes

@@ -75,8 +75,9 @@ class TurnRunner:
                     t0: float) -> TurnResult:
         p = self._p
         timings = StageTimings()
-        notes = match.notes(start, _Registered(p))
-        request = self._face_request(match)
+        neutral = p.dialogue.neutral(match.person_id)
+        notes = match.notes(start, neutral_registered=neutral is not None)
+        request = self._face_request(match, neutral)
         context = p.dialogue.context()
         with p.scheduler.hold() as hold:  # the worker parks at once: the graphs get both cores
             text, probs = self._text_states(turn, context, notes, hold)
@@ -144,13 +145,13 @@ class TurnRunner:
             return grant.waited_ms, dataclasses.replace(request, process_tail=False)
         return grant.waited_ms + hold.store(Access.OWN).waited_ms, request
 
-    def _face_request(self, match: HintMatch) -> TurnFaceRequest:
+    def _face_request(self, match: HintMatch, neutral: Optional[np.ndarray]) -> TurnFaceRequest:
         p = self._p
         bounded = p.options.bounded_tail
         tail = p.options.tail
         return TurnFaceRequest(
             max_frames=p.max_frames, selection=p.options.turn.frame_selection,
-            neutral=p.dialogue.neutral(match.person_id), neutral_id=match.person_id,
+            neutral=neutral, neutral_id=match.person_id,
             neutral_anchor=p.options.turn.neutral_anchor,
             tail_limit=tail.max_frames if bounded else None,
             tail_limit_with_faces=tail.max_frames_with_faces if bounded else None,
@@ -172,13 +173,3 @@ class TurnRunner:
         """A new dialogue (between turns)."""
         with self._lock:
             self._p.dialogue.reset()
-
-
-class _Registered:
-    """Whether a person has a registered neutral face (asked of the dialogue state)."""
-
-    def __init__(self, parts: EngineParts) -> None:
-        self._dialogue = parts.dialogue
-
-    def __contains__(self, person_id: object) -> bool:
-        return isinstance(person_id, str) and self._dialogue.has_neutral(person_id)
