@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import json
 import logging
 import sys
 import time
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ugotme import cli_args
+from ugotme.bench.server_process import engine_option as _engine_option
 from typing import Any, Optional, Sequence
 
 log = logging.getLogger(__name__)
@@ -54,6 +56,7 @@ class BenchOptions:
     partial_lead_s: float = 0.6
     quiet_turns: Optional[int] = None
     record: Optional[str] = None  # also stream with the server recording (frames mode): a paired run
+    engine_options: tuple[str, ...] = ()  # NAME=VALUE for the stream server's EngineOptions
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -121,6 +124,9 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="also run the end-to-end stream with the server recording its sessions "
                         "(serve --record, --record-frames as given) into a temporary folder: rows "
                         "labelled '(record MODE)' beside the unrecorded ones")
+    p.add_argument("--engine-option", action="append", default=[], type=_engine_option, metavar="NAME=VALUE",
+                   help="an EngineOptions field of the end-to-end server by its flat name, e.g. "
+                        "speculate_hold=never (repeatable; VALUE read as JSON, else a string)")
     p.add_argument("--meld-dir", type=cli_args.existing_dir, default=None,
                    help="MELD csv folder for real dialogue text (default $UGOTME_MELD_DIR, else "
                         "../shared/data/meld from the working directory or the checkout)")
@@ -142,7 +148,8 @@ def _run_cli(args: argparse.Namespace) -> int:
                             baseline_turns=args.baseline_turns, exact_view=args.exact_view,
                             use_faces=args.use_faces, partial_match=args.partial_match,
                             quiet_turns=args.quiet_turns, partial_lead_s=args.partial_lead,
-                            record=args.record,
+                            record=args.record, engine_options=tuple(f"{n}={json.dumps(v)}" for n, v in
+                                                                     args.engine_option),
                             extra_meta={"argv": list(sys.argv)})
     except ValueError as exc:
         log.error("%s", exc)
@@ -180,7 +187,7 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
         warmup_turns=1 if opts.quick else 2, idle_seconds=2.0 if opts.quick else 8.0,
         turn_seconds=opts.turn_seconds, soak_minutes=opts.soak_minutes, precision=opts.precision,
         use_faces=opts.use_faces, distinct_frames=10 if opts.quick else 50, partial_match=opts.partial_match,
-        partial_lead_s=opts.partial_lead_s,
+        partial_lead_s=opts.partial_lead_s, engine_options=opts.engine_options,
         quiet_turns=opts.quiet_turns if opts.quiet_turns is not None else (2 if opts.quick else 3))
     # No warm-up turn: the torch stage rows ran the same models just before; each turn is ~30 s.
     baseline_runs = opts.baseline_turns or (1 if opts.quick else 2)
@@ -193,7 +200,8 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
                     "ort_allow_spinning": False, "torch_threads": opts.threads,
                     "server": "EngineOptions defaults: turn_threads 2, vision_threads 1, spinning off"},
         "server_engine_options": {k: (str(v) if isinstance(v, Path) else v)
-                                  for k, v in EngineOptions().to_flat().items()},
+                                  for k, v in EngineOptions.of(**dict(_engine_option(o) for o in
+                                                                      opts.engine_options)).to_flat().items()},
         "stream": {"fps": stream_opts.fps, "size": f"{stream_opts.width}x{stream_opts.height}",
                    "turn_seconds": stream_opts.turn_seconds, "turns": stream_opts.turns,
                    "precision": stream_opts.precision, "use_faces": stream_opts.use_faces,

@@ -14,9 +14,24 @@ import logging
 import sys
 import threading
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 log = logging.getLogger(__name__)
+
+
+def engine_option(text: str) -> tuple[str, Any]:
+    """``NAME=VALUE`` -> (name, value): an EngineOptions flat name; VALUE as JSON (2, true, null)
+    or else the string itself (auto)."""
+    from ugotme.runtime.options import EngineOptions
+
+    name, sep, raw = text.partition("=")
+    if not sep or name not in EngineOptions.flat_names():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=VALUE with NAME one of "
+                                         f"{', '.join(sorted(EngineOptions.flat_names()))}")
+    try:
+        return name, json.loads(raw)
+    except ValueError:
+        return name, raw
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -30,6 +45,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                              "face path into the fusion (latency work)")
     parser.add_argument("--record", type=Path, default=None, help="record the sessions here (serve --record)")
     parser.add_argument("--record-frames", default="turns", choices=["all", "turns", "none"])
+    parser.add_argument("--engine-option", action="append", default=[], type=engine_option, metavar="NAME=VALUE",
+                        help="another EngineOptions field by its flat name (VALUE read as JSON, else a string)")
     parser.add_argument("--log-level", default="WARNING")
     args = parser.parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
@@ -43,7 +60,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     engine = Engine.from_bundle(args.bundle, EngineOptions.of(precision=args.precision,
                                                            turn_threads=args.turn_threads,
                                                            vision_threads=args.vision_threads,
-                                                           use_faces=args.use_faces))
+                                                           use_faces=args.use_faces,
+                                                           **dict(args.engine_option)))
     server_options = ServerOptions(host="127.0.0.1", frame_port=0, turn_port=0)
     observers = []
     recording = None

@@ -9,7 +9,8 @@ streaming thread sends pre-encoded scene frames on the PUSH socket; the main thr
 socket and waits for each reply.
 
 Phases: ``quiet_turns`` turns before any frame is streamed (the turn path with the vision worker
-idle), ``idle_seconds`` of streaming alone (can the vision worker keep up with 25 FPS, and at what
+idle; the first timed cold turns repeat their prompts, so the stream's cost is read like against
+like), ``idle_seconds`` of streaming alone (can the vision worker keep up with 25 FPS, and at what
 CPU share?), ``warmup_turns`` untimed turns, ``turns`` timed cold turns (no partial transcripts),
 then with ``partial_match`` set as many turns again preceded by timed ``turn_partial`` messages
 (three, ``partial_lead_s`` + 1.0 / + 0.4 / + 0 s before the turn end: a streaming ASR's final
@@ -73,6 +74,7 @@ class StreamOptions:
     quiet_turns: int = 3  # timed turns before streaming starts (worker idle); 0: skip
     partial_match: Optional[float] = None  # with partials: probability that the last one is the final text
     partial_lead_s: float = 0.6  # the last partial comes this long before the turn (ASR endpointing)
+    engine_options: tuple[str, ...] = ()  # NAME=VALUE for the server's EngineOptions (flat names)
     seed: int = 0
 
 
@@ -81,9 +83,9 @@ class ServerProcess:
 
     def __init__(self, bundle: Path, precision: str, log_file: Optional[Path] = None,
                  start_timeout_s: float = 600.0, use_faces: str = "always",
-                 record: Optional[tuple[Path, str]] = None) -> None:
+                 record: Optional[tuple[Path, str]] = None, engine_options: tuple[str, ...] = ()) -> None:
         cmd = [sys.executable, "-m", "ugotme.bench.server_process", str(bundle), "--precision", precision,
-               "--use-faces", use_faces]
+               "--use-faces", use_faces] + [f"--engine-option={o}" for o in engine_options]
         if record is not None:  # (folder, frames mode)
             cmd += ["--record", str(record[0]), "--record-frames", record[1]]
         self._own_log = log_file is None
@@ -250,7 +252,7 @@ def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOpti
     record_dir = tempfile.TemporaryDirectory(prefix="ugotme-bench-record-")  # a recording server writes here
     record = (Path(record_dir.name), options.record_frames) if options.record_frames else None
     with record_dir, ServerProcess(bundle, options.precision, log_file, options.start_timeout_s, options.use_faces,
-                                   record) as server:
+                                   record, options.engine_options) as server:
         raw["server_start_s"] = time.monotonic() - t_start
         raw["rss_after_start_mb"] = rss_mb(server.pid)
         proc = psutil.Process(server.pid)
@@ -264,8 +266,9 @@ def run_stream(bundle: Path, label: str, text: DialogueText, options: StreamOpti
             raw["server_bundle_version"] = info.bundle_version
             turns = _TurnDriver(link, text, options)
             if options.quiet_turns > 0:  # the turn path alone: no frames yet, the worker idle
-                turns.run(1, record=False)
+                turns.run(options.warmup_turns, record=False)
                 turns.run(options.quiet_turns, record=True, server=server, kind="quiet")
+                turns.restart()  # the first timed cold turns repeat these prompts, in the stream
             streamer.start()
             time.sleep(min(2.0, options.idle_seconds))  # let the worker reach steady state
             a = _cpu_snap(proc, link)
@@ -334,6 +337,11 @@ class _TurnDriver:
             return "matched", prefixes[:-1] + [utt]
         last = " ".join(words[:-1]) if len(words) > 1 else utt + " uh"
         return "differed", prefixes[:-1] + [last]
+
+    def restart(self) -> None:
+        """Start the script again (a reset before the next turn), so the next turns repeat the prompts."""
+        self.pos = 0
+        self.dialogue = -1
 
     def _frames_done(self) -> float:
         engine = self.link.stats().engine
@@ -420,6 +428,11 @@ def _rows(label: str, size: str, raw: dict[str, Any], options: StreamOptions) ->
             rows.append(latency_row(f"  worker idle, server part: {key[:-3]}", "e2e",
                                     [r["timings"][key] for r in quiet if key in r["timings"]], label,
                                     "from the reply's timings"))
+        same = [r for r in every if r["kind"] == "cold"][:len(quiet)]
+        if len(same) == len(quiet):  # like against like: the text encoder's time depends on the prompt's length
+            rows.append(latency_row("  the same prompts in the stream, server part: text_encoder", "e2e",
+                                    [r["timings"]["text_encoder_ms"] for r in same], label,
+                                    f"the first {len(same)} timed cold turns (their prompts are the quiet turns')"))
     during = [r for r in every if r["kind"] != "quiet"]
     if during:
         secs = sum(r["rtt_ms"] for r in during) / 1e3

@@ -90,14 +90,17 @@ def assemble(bundle: Bundle, options: EngineOptions, probe: Probe = no_probe) ->
     speculator = None
     if options.speculation.text:
         def sessions() -> SpeculationSessions:
-            """(Speculation thread, first partial.) A one-thread session of the text encoder; when
-            faces do not reach the fusion, its text-only answer is speculated too, on the turn's fusion."""
+            """(Speculation thread, first partial.) Its own session of the text encoder (no spinning:
+            it runs beside the worker); a run holding the cores uses the turn's; when faces do not
+            reach the fusion, its text-only answer is speculated too, on the turn's fusion."""
             so = SessionOptions(intra_op_threads=options.speculation.threads,
                                 allow_spinning=options.sessions.allow_spinning)
             text = TextEncoder(make_session(bundle.path / bundle.chosen[ROLE_TEXT].file, so),
                                m.graphs[ROLE_TEXT], m.text)
-            return SpeculationSessions(text, None if fused else models.fusion)
-        speculator = TextSpeculator(models, dialogue.context, sessions, store.dim, probe)
+            return SpeculationSessions(text, None if fused else models.fusion, held_text=models.text)
+        speculator = TextSpeculator(models, dialogue.context, sessions, store.dim, probe,
+                                    try_hold=scheduler.try_hold, hold=options.speculation.hold,
+                                    hold_budget_ms=worker.hold_budget_ms)
     return EngineParts(bundle, options, fused, max_frames, ring, store, pre, encoder, face_spec, dialogue,
                        scheduler, worker, models, speculator, TurnTally())
 

@@ -21,6 +21,7 @@ from ugotme.runtime.bundle.manifest import ROLE_FACE, ROLE_FUSION, ROLE_ONET, RO
 from ugotme.runtime.bundle.sessions import SessionOptions
 from ugotme.runtime.frames.decode import DEFAULT_MAX_PIXELS
 from ugotme.runtime.frames.ring import DEFAULT_CAPACITY, DEFAULT_MAX_FRAME_BYTES
+from ugotme.runtime.text.speculation import HoldMode
 from ugotme.runtime.vision.turn_faces import FrameSelection
 
 __all__ = ["EngineOptions", "SessionsOptions", "VisionOptions", "TurnOptions", "TailOptions", "SpeculationOptions",
@@ -131,9 +132,11 @@ class SpeculationOptions:
     """Interim transcripts (``on_partial``) encoded while the person speaks."""
 
     text: bool = True  # encode the newest partial's prompt speculatively
-    threads: int = 1  # intra-op threads of the speculation sessions (made on the first partial)
+    threads: int = 1  # intra-op threads of its own text encoder (runs beside the worker; made on the first partial)
+    hold: HoldMode = "auto"  # a run parks the worker; "auto": when, as measured here, it would end after the turn
 
     def __post_init__(self) -> None:
+        _check_choices(self, ("hold",))
         if self.threads < 1:
             raise ValueError(f"speculation threads must be >= 1, got {self.threads}")
 
@@ -153,6 +156,7 @@ _FLAT: dict[str, tuple[str, str]] = {
     "tail_max_faces": ("tail", "max_faces"),
     "speculate": ("speculation", "text"),
     "speculate_threads": ("speculation", "threads"),
+    "speculate_hold": ("speculation", "hold"),
 }
 
 

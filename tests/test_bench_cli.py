@@ -77,7 +77,7 @@ def quick_run(face_stub, tmp_path_factory):
     with contextlib.redirect_stdout(printed):
         code = main(["bench", "--bundle", str(face_stub), "--quick", "--turn-seconds", "1", "--turns", "2",
                      "--partial-match", "0.5", "--partial-lead", "0.2", "--record", "turns",
-                     "--json", str(out), "--plot", str(png)])
+                     "--engine-option", "speculate_hold=always", "--json", str(out), "--plot", str(png)])
     return {"code": code, "printed": printed.getvalue(), "json": out, "png": png}
 
 
@@ -107,6 +107,12 @@ def test_quick_bench_writes_json_and_plot(quick_run):
     assert len(e2e) in (2, 3) and len(partial_rows) == len(e2e) - 1
     assert sum(r["runs"] for r in partial_rows) == 2  # matched + differed turns
     assert rows["turn path, no frames streaming (worker idle): turn end -> command"]["runs"] == 2
+    # the quiet turns' prompts again, in the stream (like against like)
+    assert rows["  the same prompts in the stream, server part: text_encoder"]["runs"] == 2
+    # the server ran with the option given, and says so; its runs held the cores
+    assert data["server_engine_options"]["speculate_hold"] == "always"
+    stream = data["bundles"][label]["stream"]
+    assert stream["server_stats_end"]["engine"]["partials_held"] >= 1
     assert "vision worker during turns: frames decoded per s" in rows
     cpu = rows["streaming + turns with partials: server CPU"]
     assert "ugotme-vision" in cpu["notes"] and "ugotme-speculate" in cpu["notes"]

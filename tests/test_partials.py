@@ -5,6 +5,8 @@ Real engines: the default bundle (real MiniLM, MTCNN, face encoder) and the stub
 
 from __future__ import annotations
 
+import contextlib
+import math
 import time
 
 import cv2
@@ -12,8 +14,12 @@ import numpy as np
 import pytest
 
 from ugotme.runtime.engine import Engine, EngineOptions
+from ugotme.runtime.frames.ring import FrameRing
 from ugotme.runtime.errors import TurnError
 from ugotme.runtime.notes import NoteCode
+from ugotme.runtime.scheduling.scheduler import Scheduler
+from ugotme.runtime.scheduling.worker import VisionWorker, WorkerOptions
+from ugotme.runtime.text.speculation import Pace, TextSpeculator
 from vision_scenes import speaker_scene
 
 FPS = 25.0
@@ -54,12 +60,14 @@ def _dialogue(bundle, partials: list[list[str]], finals: list[str], frames: list
         return out, eng.stats()
 
 
-@pytest.mark.parametrize("use_faces", ["always", "auto"])
-def test_matching_partial_is_reused_and_answers_as_the_cold_path(default_bundle, scene_jpegs, use_faces):
+@pytest.mark.parametrize("use_faces,hold", [("always", "always"), ("auto", "never")])
+def test_matching_partial_is_reused_and_answers_as_the_cold_path(default_bundle, scene_jpegs, use_faces, hold):
+    """Whether the speculative runs park the worker (hold "always") or run beside it, a hit answers
+    as the cold path."""
     finals = [FINAL, "What do we do now?"]
     partials = [["I can't", "I can't believe it, that's", FINAL], ["What do", "What do we do now?"]]
     cold, cs = _dialogue(default_bundle, [[], []], finals, scene_jpegs, use_faces=use_faces)
-    hot, hs = _dialogue(default_bundle, partials, finals, scene_jpegs, use_faces=use_faces)
+    hot, hs = _dialogue(default_bundle, partials, finals, scene_jpegs, use_faces=use_faces, speculate_hold=hold)
     for c, h in zip(cold, hot):
         assert NoteCode.SPECULATIVE_TEXT in _codes(h) and NoteCode.SPECULATIVE_TEXT not in _codes(c)
         assert h.face_frames == c.face_frames and h.emotion == c.emotion
@@ -67,6 +75,7 @@ def test_matching_partial_is_reused_and_answers_as_the_cold_path(default_bundle,
             assert h.probabilities[lab] == pytest.approx(p, abs=1e-5)
     assert (hs.partials_received, hs.partials_hit, hs.partials_missed) == (5, 2, 0)
     assert hs.partials_encoded == 5  # each waited for: none superseded
+    assert hs.partials_held == (5 if hold == "always" else 0)
     assert (cs.partials_received, cs.partials_hit, cs.partials_missed) == (0, 0, 0)
 
 
@@ -158,7 +167,8 @@ def test_a_matching_run_expected_to_end_later_than_a_cold_one_is_cancelled(defau
                 raise RuntimeError("terminated")
 
         spec._make_sessions = lambda: type(real())(Slow(), None)
-        spec._run_ms, spec._cold_ms = 10_000.0, 1.0  # runs of 10 s against 1 ms cold
+        # runs beside the worker at 100 ms a token against 0.01 ms on the turn path
+        spec._pace = Pace(beside_ms_per_token=100.0, cold_ms_per_token=0.01)
         eng.on_partial(FINAL)
         until = time.monotonic() + 60
         while not started and time.monotonic() < until:
@@ -222,3 +232,60 @@ def test_a_run_told_to_stop_that_ends_anyway_is_dropped_and_counted_once(default
         r = eng.on_turn("I can't believe it", None, 1.0, duration=0.0)
     assert (s.partials_received, s.partials_superseded, s.partials_encoded) == (2, 1, 1)
     assert NoteCode.SPECULATIVE_TEXT in _codes(r)
+
+
+def _speculator(hold: str, pace: Pace) -> TextSpeculator:
+    """A speculator with measured figures ``pace`` (its models and sessions are never used here)."""
+    spec = TextSpeculator(None, tuple, lambda: None, 4, try_hold=contextlib.nullcontext, hold=hold)  # type: ignore[arg-type]
+    spec._pace = pace
+    return spec
+
+
+LATE = Pace(lead_ms=600.0, beside_ms_per_token=5.0, cold_ms_per_token=2.5)
+
+
+@pytest.mark.parametrize("pace,tokens,budget,want", [
+    (Pace(), 100, math.inf, False),  # nothing measured yet: beside the worker, to measure it
+    (LATE, 100, math.inf, False),  # 500 ms beside the worker: in time
+    (LATE, 130, math.inf, True),  # 650 ms: late; 325 ms holding the cores
+    (LATE, 130, 320.0, False),  # ... but the worker would stride after 320 ms
+    (Pace(lead_ms=600.0, beside_ms_per_token=5.0, held_ms_per_token=3.0, cold_ms_per_token=2.5), 130, 400.0, True),
+    (Pace(lead_ms=600.0, beside_ms_per_token=5.0, held_ms_per_token=6.0), 130, math.inf, False),  # no faster
+    (Pace(lead_ms=600.0, beside_ms_per_token=5.0), 130, math.inf, True),  # late, holding not yet measured: try it
+])
+def test_auto_holds_the_cores_only_when_a_run_beside_the_worker_would_end_after_the_turn(pace, tokens, budget, want):
+    spec = _speculator("auto", pace)
+    with spec._cond:
+        assert spec._wants_hold(tokens, budget) is want
+
+
+def test_hold_never_and_always_ignore_the_figures():
+    late = Pace(lead_ms=10.0, beside_ms_per_token=5.0, cold_ms_per_token=1.0)
+    early = Pace(lead_ms=1e6, beside_ms_per_token=5.0, cold_ms_per_token=1.0)
+    for pace in (late, early):
+        assert _speculator("never", pace)._wants_hold(100, math.inf) is False
+        assert _speculator("always", pace)._wants_hold(100, 0.0) is True
+    with pytest.raises(ValueError):
+        _speculator("sometimes", late)
+    with pytest.raises(ValueError):
+        TextSpeculator(None, tuple, lambda: None, 4, hold="always")  # type: ignore[arg-type]  # no try_hold
+
+
+def test_the_hold_budget_is_the_backlog_the_worker_absorbs_before_it_strides():
+    """At 25 FPS with ``stride_backlog`` 8: 8 frame intervals (320 ms) with nothing waiting, less
+    with frames waiting, none past the backlog; unbounded when the worker never strides or no
+    frames stream."""
+    ring = FrameRing(capacity=32)
+    worker = VisionWorker(ring, None, None, None, Scheduler(), WorkerOptions(stride_backlog=8))  # type: ignore[arg-type]
+    assert worker.hold_budget_ms() == math.inf  # no frames
+    pixels = np.zeros((4, 4, 3), np.uint8).tobytes()
+    for i in range(11):
+        ring.push(pixels, i / FPS, i, "bgr8", 4, 4)
+    worker._next = 11  # the worker is caught up
+    assert worker.hold_budget_ms() == pytest.approx(320.0)
+    worker._next = 8  # three frames wait
+    assert worker.hold_budget_ms() == pytest.approx(200.0)
+    worker._next = 0
+    assert worker.hold_budget_ms() == 0.0
+    exact = VisionWorker(ring, None, None, None, Scheduler(), WorkerOptions(stride="off"))  # type: ignore[arg-type]
+    assert exact.hold_budget_ms() == math.inf

@@ -34,6 +34,7 @@ TEXTS = ["I can't believe it, that's amazing!", "Nobody told me about the party.
          "What are you doing here?", "I love this place so much.", "Well, okay then."]
 RUNS = int(os.environ.get("UGOTME_FUZZ_RUNS", "200"))
 SCENARIOS = 4
+HOLDS = ("never", "always", "auto")  # speculate_hold, by run: speculative runs beside the worker or parking it
 BOUND_S = 20.0  # a run's wall-clock bound: beyond it the run is taken as deadlocked
 
 
@@ -124,6 +125,7 @@ def sequential_answers(bundle: Bundle, sc: Scenario) -> list:
 @dataclass
 class RunReport:
     violations: list[str] = field(default_factory=list)
+    held: int = 0  # speculative runs that held the cores
 
 
 def run_schedule(bundle: Bundle, sc: Scenario, want: list, seed: int, bound_s: float = BOUND_S) -> RunReport:
@@ -143,7 +145,7 @@ def run_schedule(bundle: Bundle, sc: Scenario, want: list, seed: int, bound_s: f
     pushed = [threading.Event() for _ in sc.frames]
     dialogue_done = threading.Event()
     got: list = []
-    eng = Engine(fresh(bundle), options(worker=True), probe=probe)
+    eng = Engine(fresh(bundle), options(worker=True).replace(speculate_hold=HOLDS[seed % len(HOLDS)]), probe=probe)
     seq = iter(range(10 ** 6))
 
     def guarded(fn):
@@ -217,6 +219,7 @@ def run_schedule(bundle: Bundle, sc: Scenario, want: list, seed: int, bound_s: f
         if not eng.wait_idle(bound_s):
             report.violations.append(f"seed {seed}: the engine did not become idle")
         s = eng.stats()
+        report.held = s.partials_held
     finally:
         eng.close()
         for th in threads:
@@ -250,16 +253,20 @@ def run_schedule(bundle: Bundle, sc: Scenario, want: list, seed: int, bound_s: f
     return report
 
 
-def fuzz(bundle: Bundle, runs: int, bound_s: float = BOUND_S, stop_at_first: bool = False) -> list[str]:
+def fuzz(bundle: Bundle, runs: int, bound_s: float = BOUND_S, stop_at_first: bool = False) -> tuple[list[str], int]:
+    """The violations of ``runs`` interleavings, and how many speculative runs held the cores."""
     violations: list[str] = []
+    held = 0
     scenarios = [make_scenario(s) for s in range(SCENARIOS)]
     wants = [sequential_answers(bundle, sc) for sc in scenarios]
     for run in range(runs):
         sc_i = run % SCENARIOS
-        violations += run_schedule(bundle, scenarios[sc_i], wants[sc_i], seed=run, bound_s=bound_s).violations
+        report = run_schedule(bundle, scenarios[sc_i], wants[sc_i], seed=run, bound_s=bound_s)
+        violations += report.violations
+        held += report.held
         if violations and stop_at_first:
             break
-    return violations
+    return violations, held
 
 
 def _engine_errors(caplog: pytest.LogCaptureFixture) -> list[str]:
@@ -276,8 +283,9 @@ def test_the_reference_uses_faces(bright_bundle):
 
 def test_hundreds_of_interleavings_keep_every_invariant(bright_bundle, caplog):
     caplog.set_level(logging.ERROR)
-    violations = fuzz(bright_bundle, RUNS)
+    violations, held = fuzz(bright_bundle, RUNS)
     assert violations == [] and _engine_errors(caplog) == []
+    assert held > 0  # speculative runs parked the worker in some interleavings
 
 
 def test_the_fuzz_catches_a_torn_context_read(bright_bundle, caplog, monkeypatch):
@@ -294,7 +302,7 @@ def test_the_fuzz_catches_a_torn_context_read(bright_bundle, caplog, monkeypatch
     caplog.set_level(logging.ERROR)
     found: list[str] = []
     for _ in range(4):  # a few rounds of runs; the first violation ends it
-        found = fuzz(bright_bundle, 20, stop_at_first=True) + _engine_errors(caplog)
+        found = fuzz(bright_bundle, 20, stop_at_first=True)[0] + _engine_errors(caplog)
         if found:
             break
     assert found, "the torn context read went unnoticed"
@@ -311,5 +319,5 @@ def test_the_fuzz_catches_a_dropped_wake_up(bright_bundle, monkeypatch):
                 self._phase = Phase.TURN  # no notify_all: the waiting turn is never told
 
     monkeypatch.setattr(Scheduler, "leave", leave_without_notify)
-    found = fuzz(bright_bundle, 30, bound_s=3.0, stop_at_first=True)
+    found = fuzz(bright_bundle, 30, bound_s=3.0, stop_at_first=True)[0]
     assert any("still running" in v or "did not become idle" in v for v in found), found

@@ -245,6 +245,16 @@ class FrameRing:
                 return None
             return float(self._ts[valid].min()), float(self._ts[valid].max())
 
+    def mean_interval(self) -> Optional[float]:
+        """Mean seconds between the buffered frames' stamps, or None with fewer than two."""
+        with self._cond:
+            valid = self._gen >= 0
+            n = int(valid.sum())
+            if n < 2:
+                return None
+            ts = self._ts[valid]
+            return float(ts.max() - ts.min()) / (n - 1)
+
     def data(self, ref: FrameRef) -> memoryview:
         """The frame's bytes as a zero-copy view of its slot (check is_current when done)."""
         off = ref.slot * self.max_bytes_per_slot

@@ -7,7 +7,9 @@ parks at its next yield point (the detector's and encoder's, given to them at co
 keeping its unit's state. The turn then asks for what it needs from the frame store
 (``TurnHold.store``): to read it quietly, to read it and encode stored crops, or to own it (the
 parked unit finishes first). ``TurnHold.encode_queued`` has the worker encode the crops it has
-queued on its own core while the turn's text encoder runs. Every transition happens under the one
+queued on its own core while the turn's text encoder runs. A speculative text run may hold the
+cores the same way (``try_hold``: only when nobody holds them; the turn runner first stops such a
+run, so a turn never meets it). Every transition happens under the one
 condition variable and wakes whoever waits on it; nobody polls. docs/ARCHITECTURE.md draws the
 states.
 """
@@ -181,20 +183,39 @@ class Scheduler:
     @contextlib.contextmanager
     def hold(self) -> Iterator["TurnHold"]:
         """Hold the cores for a turn (or a neutral-face registration): the worker stops or parks at
-        its next yield point; leaving the block lets it go on."""
-        self._probe("hold")
-        with self._cond:
-            if self._phase in _HELD_BY_TURN:
-                raise RuntimeError("the scheduler is already held by a turn")
-            self._set(Phase.TURN if self._phase is Phase.IDLE else Phase.YIELDING)
+        its next yield point; leaving the block lets it go on. Raises when already held."""
+        if not self._acquire():
+            raise RuntimeError("the scheduler is already held by a turn")
         try:
             yield TurnHold(self)
         finally:
-            self._probe("release")
-            with self._cond:
-                self._flush_wanted = False
-                # TURN: the worker waits between units; else it is inside a unit, which goes on
-                self._set(Phase.IDLE if self._phase is Phase.TURN else Phase.WORKING)
+            self._release()
+
+    @contextlib.contextmanager
+    def try_hold(self) -> Iterator[bool]:
+        """Hold the cores when nobody does (a speculative text run on both cores); never waits.
+        Yields whether it holds them."""
+        held = self._acquire()
+        try:
+            yield held
+        finally:
+            if held:
+                self._release()
+
+    def _acquire(self) -> bool:
+        self._probe("hold")
+        with self._cond:
+            if self._phase in _HELD_BY_TURN:
+                return False
+            self._set(Phase.TURN if self._phase is Phase.IDLE else Phase.YIELDING)
+        return True
+
+    def _release(self) -> None:
+        self._probe("release")
+        with self._cond:
+            self._flush_wanted = False
+            # TURN: the worker waits between units; else it is inside a unit, which goes on
+            self._set(Phase.IDLE if self._phase is Phase.TURN else Phase.WORKING)
 
     def _encode_queued(self) -> None:
         self._probe("encode_queued")

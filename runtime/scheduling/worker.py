@@ -12,6 +12,7 @@ strides: stride = backlog // stride_backlog + 1, the next stride - 1 frames are 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from dataclasses import dataclass
 from typing import Callable, Optional
@@ -85,6 +86,15 @@ class VisionWorker:
         speculation follows the latest dialogue change (tests, offline runs)."""
         with self._idle:
             return self._idle.wait_for(lambda: not self.running or self._caught_up(), timeout)
+
+    def hold_budget_ms(self) -> float:
+        """How long the cores may be held from now before more frames wait than ``stride_backlog``
+        (the worker would then stride): inf when it never strides or no frames stream."""
+        interval = self._ring.mean_interval()
+        if self._options.stride != "auto" or interval is None or interval <= 0:
+            return math.inf
+        waiting = self._ring.next_index - self._next  # ints read without a lock (any thread)
+        return max(0.0, (self._options.stride_backlog - waiting) * interval * 1e3)
 
     def _caught_up(self) -> bool:
         return (self._next >= self._ring.next_index and not self._spec.pending

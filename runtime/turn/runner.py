@@ -1,11 +1,12 @@
 """One turn, from its admission to its TurnResult: the text states, the faces, the answer.
 
 ``TurnRunner`` serialises turns, resets and neutral-face registrations (its lock) and runs each
-under the scheduler's hold, so the turn's graphs get both cores:
+under the scheduler's hold (after stopping a speculative run's), so the turn's graphs get both cores:
 
-* a human turn: the worker yields at once -> the turn's prompt, after the dialogue's context ->
-  the speculative encoding of that exact prompt (``TextSpeculator``), or the text encoder on both
-  cores (the worker encodes its queued crops beside it when faces reach the fusion) -> the frame
+* a human turn: the turn's prompt, after the dialogue's context -> the speculation's claim (its
+  run for that exact prompt, ``TextSpeculator``, ends and gives back the cores) -> the worker yields
+  -> the claimed encoding, or the text encoder on both cores (the worker encodes its queued crops
+  beside it when faces reach the fusion) -> the frame
   store, as the turn needs it (``_face_access``) -> ``turn_faces`` over the window's frames (the
   tail the worker had not reached, bounded under load) -> fusion, policy -> ``TurnResult``; when
   faces do not reach the fusion, the text-only answer comes before the store is touched;
@@ -16,6 +17,7 @@ under the scheduler's hold, so the turn's graphs get both cores:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import threading
@@ -35,7 +37,8 @@ from ugotme.runtime.results import StageTimings, TurnResult
 from ugotme.runtime.scheduling.scheduler import Access, TurnHold
 from ugotme.runtime.text.prompt import Turn
 from ugotme.runtime.turn.hints import HintMatch
-from ugotme.runtime.turn.models import TextStates
+from ugotme.runtime.text.speculation import Speculated
+from ugotme.runtime.turn.models import Prompt, TextStates
 from ugotme.runtime.vision.turn_faces import TurnFaceRequest, face_notes, turn_faces
 
 log = logging.getLogger(__name__)
@@ -78,9 +81,11 @@ class TurnRunner:
         neutral = p.dialogue.neutral(match.person_id)
         notes = match.notes(start, neutral_registered=neutral is not None)
         request = self._face_request(match, neutral)
-        context = p.dialogue.context()
+        prompt = p.models.prompt(turn, p.dialogue.context())
+        # first the speculation: its run for this prompt ends (or is cancelled) and gives back the cores
+        done, waited_ms = p.text_speculator.claim(prompt) if p.text_speculator is not None else (None, 0.0)
         with p.scheduler.hold() as hold:  # the worker parks at once: the graphs get both cores
-            text, probs = self._text_states(turn, context, notes, hold)
+            text, probs = self._text_states(prompt, done, waited_ms, notes, hold)
             timings.tokenize_ms, timings.text_encoder_ms = text.tokenize_ms, text.encode_ms
             early = None
             if not p.faces_fused:  # text alone: answered before the store is touched
@@ -107,20 +112,17 @@ class TurnRunner:
         log.debug("turn %d: %s (%d faces, %.1f ms)", turn_id, answer.emotion, len(fused), timings.total_ms)
         return result
 
-    def _text_states(self, turn: Turn, context: tuple[Turn, ...], notes: list[Note],
+    def _text_states(self, prompt: Prompt, done: Optional[Speculated], waited_ms: float, notes: list[Note],
                      hold: TurnHold) -> tuple[TextStates, Optional[np.ndarray]]:
-        """The speculative encoding of the turn's exact prompt (its ms: the wait for it) or the
-        text encoder now; and the text-only probabilities when those were speculated too."""
+        """The speculative encoding of the turn's exact prompt, ``done`` (its ms: the wait for it),
+        or the text encoder now; and the text-only probabilities when those were speculated too."""
         p = self._p
-        prompt = p.models.prompt(turn, context)
-        spec = p.text_speculator
-        done, waited_ms = spec.claim(prompt) if spec is not None else (None, 0.0)
         if done is None:
             if p.faces_fused:  # the worker encodes the queued faces beside the text encoder
                 hold.encode_queued()
             text = p.models.encode(prompt)
-            if spec is not None:
-                spec.note_cold(text.encode_ms)
+            if p.text_speculator is not None:
+                p.text_speculator.note_cold(text.encode_ms, int(prompt.ids.shape[1]))
             return text, None
         notes.append(Note(NoteCode.SPECULATIVE_TEXT))
         return dataclasses.replace(done.states, tokenize_ms=prompt.tokenize_ms, encode_ms=waited_ms), \
@@ -161,7 +163,9 @@ class TurnRunner:
     def register_neutral(self, person_id: str, frame: DecodedFrame) -> None:
         """``person_id``'s neutral face from one decoded image (the store is owned meanwhile)."""
         p = self._p
-        with self._lock, p.scheduler.hold() as hold:
+        spec = p.text_speculator
+        with self._lock, (spec.pause() if spec is not None else contextlib.nullcontext()), \
+                p.scheduler.hold() as hold:
             hold.store(Access.OWN)
             try:
                 face = p.store.neutral_face(frame)
