@@ -46,7 +46,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--record", type=Path, default=None, help="record the sessions here (serve --record)")
     parser.add_argument("--record-frames", default="turns", choices=["all", "turns", "none"])
     parser.add_argument("--engine-option", action="append", default=[], type=engine_option, metavar="NAME=VALUE",
-                        help="another EngineOptions field by its flat name (VALUE read as JSON, else a string)")
+                        help="an EngineOptions field by its flat name, over the flags above (VALUE read as JSON, "
+                             "else a string)")
     parser.add_argument("--log-level", default="WARNING")
     args = parser.parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
@@ -57,11 +58,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from ugotme.runtime.engine import Engine, EngineOptions
     from ugotme.server.server import Server, ServerOptions
 
-    engine = Engine.from_bundle(args.bundle, EngineOptions.of(precision=args.precision,
-                                                           turn_threads=args.turn_threads,
-                                                           vision_threads=args.vision_threads,
-                                                           use_faces=args.use_faces,
-                                                           **dict(args.engine_option)))
+    flat = {"precision": args.precision, "turn_threads": args.turn_threads,
+            "vision_threads": args.vision_threads, "use_faces": args.use_faces}
+    engine = Engine.from_bundle(args.bundle, EngineOptions.of(**{**flat, **dict(args.engine_option)}))
     server_options = ServerOptions(host="127.0.0.1", frame_port=0, turn_port=0)
     observers = []
     recording = None
