@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import logging
 import sys
 import time
@@ -56,7 +55,7 @@ class BenchOptions:
     partial_lead_s: float = 0.6
     quiet_turns: Optional[int] = None
     record: Optional[str] = None  # also stream with the server recording (frames mode): a paired run
-    engine_options: tuple[str, ...] = ()  # NAME=VALUE for the stream server's EngineOptions
+    engine_options: tuple[tuple[str, Any], ...] = ()  # (flat name, value) for the stream server's EngineOptions
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -148,8 +147,7 @@ def _run_cli(args: argparse.Namespace) -> int:
                             baseline_turns=args.baseline_turns, exact_view=args.exact_view,
                             use_faces=args.use_faces, partial_match=args.partial_match,
                             quiet_turns=args.quiet_turns, partial_lead_s=args.partial_lead,
-                            record=args.record, engine_options=tuple(f"{n}={json.dumps(v)}" for n, v in
-                                                                     args.engine_option),
+                            record=args.record, engine_options=tuple(args.engine_option),
                             extra_meta={"argv": list(sys.argv)})
     except ValueError as exc:
         log.error("%s", exc)
@@ -200,8 +198,7 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
                     "ort_allow_spinning": False, "torch_threads": opts.threads,
                     "server": "EngineOptions defaults: turn_threads 2, vision_threads 1, spinning off"},
         "server_engine_options": {k: (str(v) if isinstance(v, Path) else v)
-                                  for k, v in EngineOptions.of(**dict(_engine_option(o) for o in
-                                                                      opts.engine_options)).to_flat().items()},
+                                  for k, v in EngineOptions.of(**dict(opts.engine_options)).to_flat().items()},
         "stream": {"fps": stream_opts.fps, "size": f"{stream_opts.width}x{stream_opts.height}",
                    "turn_seconds": stream_opts.turn_seconds, "turns": stream_opts.turns,
                    "precision": stream_opts.precision, "use_faces": stream_opts.use_faces,

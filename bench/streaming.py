@@ -74,7 +74,7 @@ class StreamOptions:
     quiet_turns: int = 3  # timed turns before streaming starts (worker idle); 0: skip
     partial_match: Optional[float] = None  # with partials: probability that the last one is the final text
     partial_lead_s: float = 0.6  # the last partial comes this long before the turn (ASR endpointing)
-    engine_options: tuple[str, ...] = ()  # NAME=VALUE for the server's EngineOptions (flat names)
+    engine_options: tuple[tuple[str, Any], ...] = ()  # (flat name, value) for the server's EngineOptions
     seed: int = 0
 
 
@@ -83,9 +83,10 @@ class ServerProcess:
 
     def __init__(self, bundle: Path, precision: str, log_file: Optional[Path] = None,
                  start_timeout_s: float = 600.0, use_faces: str = "always",
-                 record: Optional[tuple[Path, str]] = None, engine_options: tuple[str, ...] = ()) -> None:
+                 record: Optional[tuple[Path, str]] = None,
+                 engine_options: tuple[tuple[str, Any], ...] = ()) -> None:
         cmd = [sys.executable, "-m", "ugotme.bench.server_process", str(bundle), "--precision", precision,
-               "--use-faces", use_faces] + [f"--engine-option={o}" for o in engine_options]
+               "--use-faces", use_faces] + [f"--engine-option={n}={json.dumps(v)}" for n, v in engine_options]
         if record is not None:  # (folder, frames mode)
             cmd += ["--record", str(record[0]), "--record-frames", record[1]]
         self._own_log = log_file is None

@@ -318,7 +318,7 @@ class TextSpeculator:
                 return
             if self._done is not None and self._done.key == prompt.key:
                 return  # the same prompt again (a repeated partial)
-            tokens = int(prompt.ids.shape[1])
+            tokens = prompt.tokens
             wants_hold = self._wants_hold(tokens, budget_ms)
             self._running, self._running_turn, self._run_options = prompt.key, turn, options
             self._run_started, self._run_tokens, self._run_held = time.perf_counter(), tokens, False

@@ -42,6 +42,11 @@ class Prompt:
     tokenize_ms: float
 
     @property
+    def tokens(self) -> int:
+        """Its length in tokens (what the text encoder's time grows with)."""
+        return int(self.ids.shape[1])
+
+    @property
     def key(self) -> bytes:
         """Identifies the input exactly (a speculative encoding is reused only for the same key)."""
         return self.ids.tobytes() + self.mask.tobytes()

@@ -122,7 +122,7 @@ class TurnRunner:
                 hold.encode_queued()
             text = p.models.encode(prompt)
             if p.text_speculator is not None:
-                p.text_speculator.note_cold(text.encode_ms, int(prompt.ids.shape[1]))
+                p.text_speculator.note_cold(text.encode_ms, prompt.tokens)
             return text, None
         notes.append(Note(NoteCode.SPECULATIVE_TEXT))
         return dataclasses.replace(done.states, tokenize_ms=prompt.tokenize_ms, encode_ms=waited_ms), \
